@@ -1,0 +1,169 @@
+"""The command line: one composition root that turns arguments into calls of the core."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import math
+import sys
+from collections.abc import Sequence
+
+import numpy as np
+
+from app import config, transforms
+
+
+class UsageError(Exception):
+    """Bad input from the command line: one line on stderr, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, no usage dump
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _finite(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"not a finite number: {text!r}")
+    return v
+
+
+def _load_config(path: str | None) -> config.CellConfig:
+    try:
+        return config.load(path)
+    except config.ConfigError as e:
+        raise UsageError(str(e)) from None
+
+
+def _model(args: argparse.Namespace):
+    from app.kinematics.model import ArmModel
+
+    try:
+        return ArmModel.from_config(_load_config(args.config))
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
+def cmd_ik(args: argparse.Namespace) -> int:
+    from app.kinematics import ik
+
+    model = _model(args)
+    pose = transforms.make(args.pose[:3], args.pose[3:])
+    current = np.array(args.current) if args.current else model.home
+    try:
+        sols = ik.solve(model, pose, args.frame, ref=current)
+    except ik.Unreachable as e:
+        raise UsageError(f"unreachable: {e}") from None
+    try:
+        selected = ik.select(model, sols, current)
+        problem = None
+    except ik.OutOfLimits as e:
+        selected, problem = None, str(e)
+    if args.json:
+        print(json.dumps({
+            "solutions": [{"q": list(s.q), "within_limits": s.within_limits} for s in sols],
+            "selected": list(selected.q) if selected else None,
+        }))
+    else:
+        print(f"{'branch':>6} {'J1':>8} {'J2':>8} {'J3':>8} {'J4':>8} {'J5':>8} {'J6':>8}  (deg)")
+        for s in sols:
+            mark = "*" if selected is not None and s is selected else " " if s.within_limits else "x"
+            print(f"{s.branch:>5}{mark} " + " ".join(f"{math.degrees(v):8.2f}" for v in s.q))
+        print("* selected (nearest to the current joints), x outside the joint ranges")
+    if problem:
+        print(f"app ik: {problem}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def cmd_kin(args: argparse.Namespace) -> int:
+    from app.kinematics import traversal, urdf
+
+    model = _model(args)
+    if args.kin_cmd == "urdf":
+        text = urdf.urdf(model)
+        if args.out:
+            with open(args.out, "w", encoding="utf-8") as f:
+                f.write(text)
+        else:
+            sys.stdout.write(text)
+        return 0
+    cfg = _load_config(args.config)
+    targets = traversal.default_targets(cfg)
+    rep = traversal.traverse(model, [p for _, p in targets])
+    if args.json:
+        print(json.dumps({
+            "targets": rep.targets,
+            "branch_mutation": {str(b): m for b, m in rep.branch_mutation.items()},
+            "selection_mutation": rep.selection_mutation,
+            "selection_branch_changes": rep.selection_branch_changes,
+        }))
+    else:
+        print(traversal.format_report(rep))
+    return 0 if rep.selection_mutation == 0 else 1
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    try:
+        mod = importlib.import_module(f"app.bench.{args.name}")
+    except ModuleNotFoundError as e:
+        if e.name != f"app.bench.{args.name}":
+            raise
+        raise UsageError(f"app bench: no benchmark named {args.name!r}") from None
+    return mod.main(args.rest, config_path=args.config)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from app import demo
+
+    return demo.run(_load_config(args.config))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="app", description="Carnation cuttings-sticking cell")
+    p.add_argument("--config", help="cell configuration (TOML); default: the shipped app/cell.toml")
+    p.add_argument("-v", "--verbose", action="store_true")
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+
+    s = sub.add_parser("ik", help="closed-form IK of one pose (m, rad; R = Rz·Ry·Rx)")
+    s.add_argument("pose", nargs=6, type=_finite, metavar="X Y Z RX RY RZ")
+    s.add_argument("--frame", choices=("tool", "flange"), default="tool")
+    s.add_argument("--current", nargs=6, type=_finite, metavar="Q", help="current joints (rad)")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_ik)
+
+    s = sub.add_parser("kin", help="kinematics tools")
+    ks = s.add_subparsers(dest="kin_cmd", required=True, parser_class=_Parser)
+    u = ks.add_parser("urdf", help="write the arm's URDF")
+    u.add_argument("-o", "--out")
+    t = ks.add_parser("traverse", help="mutation rate of each IK branch over the layout's targets")
+    t.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_kin)
+
+    s = sub.add_parser("bench", help="benchmarks: one JSON object on stdout")
+    s.add_argument("name")
+    s.add_argument("rest", nargs=argparse.REMAINDER)
+    s.set_defaults(func=cmd_bench)
+
+    s = sub.add_parser("run", help="run the cell")
+    s.set_defaults(func=cmd_run)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                            format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        return args.func(args)
+    except UsageError as e:
+        print(str(e), file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130

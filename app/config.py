@@ -1,0 +1,242 @@
+"""The cell configuration: one TOML file, read once at start into frozen values.
+
+A bad file fails at start with the file, the key and what was expected (ConfigError), never later.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - the Jetson's Python 3.10
+    import tomli as tomllib
+
+DEFAULT_PATH = Path(__file__).with_name("cell.toml")
+
+
+class ConfigError(ValueError):
+    """A configuration file that cannot be used; says which file, which key and what was expected."""
+
+    def __init__(self, path: Path | str, key: str, expected: str, got: Any = None) -> None:
+        self.path, self.key, self.expected = str(path), key, expected
+        got_s = "" if got is None else f", got {got!r}"
+        super().__init__(f"{path}: key '{key}': expected {expected}{got_s}")
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    name: str
+    mdh: np.ndarray  # (6, 4): alpha_{i-1} rad, a_{i-1} m, d_i m, theta offset rad
+    joint_min: np.ndarray
+    joint_max: np.ndarray
+    max_velocity: np.ndarray
+    max_acceleration: np.ndarray
+    max_tcp_speed: float
+    ik_weights: np.ndarray
+    home: np.ndarray
+
+
+@dataclass(frozen=True)
+class ToolConfig:
+    xyz: np.ndarray
+    rpy: np.ndarray
+
+
+@dataclass(frozen=True)
+class BeltConfig:
+    height: float
+    pick_x: tuple[float, float]
+    pick_y: tuple[float, float]
+    speed: float
+
+
+@dataclass(frozen=True)
+class TrayConfig:
+    origin: np.ndarray
+    yaw: float
+    rows: int
+    cols: int
+    pitch: float
+    size: np.ndarray
+
+
+@dataclass(frozen=True)
+class InsertionConfig:
+    depth: float
+    depth_range: tuple[float, float]
+    inclination: float
+    inclination_range: tuple[float, float]
+    grip_to_stem_end: float
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    path: str
+    arm: ArmConfig
+    tool: ToolConfig
+    belt: BeltConfig
+    tray: TrayConfig
+    insertion: InsertionConfig
+
+
+class _Reader:
+    """Typed access to a parsed TOML table that names the dotted key in every error."""
+
+    def __init__(self, path: Path | str, table: dict[str, Any], prefix: str = "") -> None:
+        self.path, self.table, self.prefix = path, table, prefix
+
+    def _key(self, key: str) -> str:
+        return f"{self.prefix}{key}"
+
+    def _get(self, key: str, expected: str) -> Any:
+        if key not in self.table:
+            raise ConfigError(self.path, self._key(key), f"{expected} (missing)")
+        return self.table[key]
+
+    def section(self, key: str) -> _Reader:
+        value = self._get(key, "a table")
+        if not isinstance(value, dict):
+            raise ConfigError(self.path, self._key(key), "a table", value)
+        return _Reader(self.path, value, f"{self._key(key)}.")
+
+    def number(self, key: str, *, positive: bool = False, nonneg: bool = False) -> float:
+        what = "a positive number" if positive else "a non-negative number" if nonneg else "a number"
+        v = self._get(key, what)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ConfigError(self.path, self._key(key), what, v)
+        if (positive and v <= 0) or (nonneg and v < 0):
+            raise ConfigError(self.path, self._key(key), what, v)
+        return float(v)
+
+    def integer(self, key: str, *, minimum: int = 1) -> int:
+        v = self._get(key, f"an integer ≥ {minimum}")
+        if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+            raise ConfigError(self.path, self._key(key), f"an integer ≥ {minimum}", v)
+        return v
+
+    def string(self, key: str) -> str:
+        v = self._get(key, "a string")
+        if not isinstance(v, str):
+            raise ConfigError(self.path, self._key(key), "a string", v)
+        return v
+
+    def vector(self, key: str, n: int, *, positive: bool = False) -> np.ndarray:
+        what = f"a list of {n} {'positive ' if positive else ''}numbers"
+        v = self._get(key, what)
+        ok = isinstance(v, list) and len(v) == n and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v
+        )
+        if not ok or (positive and min(v) <= 0):
+            raise ConfigError(self.path, self._key(key), what, v)
+        return np.array(v, dtype=float)
+
+    def interval(self, key: str) -> tuple[float, float]:
+        lo, hi = self.vector(key, 2)
+        if not lo < hi:
+            raise ConfigError(self.path, self._key(key), "[low, high] with low < high", [lo, hi])
+        return float(lo), float(hi)
+
+    def matrix(self, key: str, rows: int, cols: int) -> np.ndarray:
+        what = f"{rows} rows of {cols} numbers"
+        v = self._get(key, what)
+        if not isinstance(v, list) or len(v) != rows:
+            raise ConfigError(self.path, self._key(key), what, v)
+        for i, row in enumerate(v):
+            if not isinstance(row, list) or len(row) != cols or not all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in row
+            ):
+                raise ConfigError(self.path, f"{self._key(key)}[{i}]", f"a row of {cols} numbers", row)
+        return np.array(v, dtype=float)
+
+
+def _arm(r: _Reader) -> ArmConfig:
+    mdh = r.matrix("mdh", 6, 4)
+    mdh[:, 0] = np.radians(mdh[:, 0])
+    mdh[:, 3] = np.radians(mdh[:, 3])
+    lo = np.radians(r.vector("joint_min_deg", 6))
+    hi = np.radians(r.vector("joint_max_deg", 6))
+    bad = np.flatnonzero(lo >= hi)
+    if bad.size:
+        raise ConfigError(r.path, f"{r.prefix}joint_min_deg", f"each below joint_max_deg (joint {bad[0] + 1})")
+    home = r.vector("home", 6)
+    out = np.flatnonzero((home < lo) | (home > hi))
+    if out.size:
+        raise ConfigError(r.path, f"{r.prefix}home", f"inside the joint ranges (joint {out[0] + 1})", home.tolist())
+    return ArmConfig(
+        name=r.string("name"),
+        mdh=mdh,
+        joint_min=lo,
+        joint_max=hi,
+        max_velocity=r.vector("max_velocity", 6, positive=True),
+        max_acceleration=r.vector("max_acceleration", 6, positive=True),
+        max_tcp_speed=r.number("max_tcp_speed", positive=True),
+        ik_weights=r.vector("ik_weights", 6, positive=True),
+        home=home,
+    )
+
+
+def parse(table: dict[str, Any], path: Path | str = "<memory>") -> CellConfig:
+    """Validate a parsed TOML table into a CellConfig."""
+    r = _Reader(path, table)
+    tool = r.section("tool")
+    layout = r.section("layout")
+    belt = layout.section("belt")
+    tray = layout.section("tray")
+    ins = r.section("insertion")
+    incl = ins.interval("inclination_range_deg")
+    if not (0 < incl[0] and incl[1] <= 90):
+        raise ConfigError(path, "insertion.inclination_range_deg", "degrees within (0, 90]", list(incl))
+    inclination = ins.number("inclination_deg", positive=True)
+    if not incl[0] <= inclination <= incl[1]:
+        raise ConfigError(path, "insertion.inclination_deg", f"within {list(incl)}", inclination)
+    depth_range = ins.interval("depth_range")
+    depth = ins.number("depth", positive=True)
+    if not depth_range[0] <= depth <= depth_range[1]:
+        raise ConfigError(path, "insertion.depth", f"within {list(depth_range)}", depth)
+    return CellConfig(
+        path=str(path),
+        arm=_arm(r.section("arm")),
+        tool=ToolConfig(xyz=tool.vector("xyz", 3), rpy=tool.vector("rpy", 3)),
+        belt=BeltConfig(
+            height=belt.number("height"),
+            pick_x=belt.interval("pick_x"),
+            pick_y=belt.interval("pick_y"),
+            speed=belt.number("speed", nonneg=True),
+        ),
+        tray=TrayConfig(
+            origin=tray.vector("origin", 3),
+            yaw=tray.number("yaw"),
+            rows=tray.integer("rows"),
+            cols=tray.integer("cols"),
+            pitch=tray.number("pitch", positive=True),
+            size=tray.vector("size", 3, positive=True),
+        ),
+        insertion=InsertionConfig(
+            depth=depth,
+            depth_range=depth_range,
+            inclination=math.radians(inclination),
+            inclination_range=(math.radians(incl[0]), math.radians(incl[1])),
+            grip_to_stem_end=ins.number("grip_to_stem_end", positive=True),
+        ),
+    )
+
+
+def load(path: Path | str | None = None) -> CellConfig:
+    """Read and validate a cell configuration file (the shipped defaults when path is None)."""
+    p = Path(path) if path is not None else DEFAULT_PATH
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(p, "<file>", "a readable TOML file", e.strerror) from None
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(p, "<file>", f"valid TOML ({e})") from None
+    return parse(table, p)
