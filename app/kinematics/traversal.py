@@ -7,7 +7,6 @@ does not exist), F_M targets where it is valid.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,7 +83,3 @@ def format_report(rep: TraversalReport) -> str:
                  f"   ({rep.selection_branch_changes} branch changes)")
     lines.append("paper, Table 4: SD-H 12.5 %, MD-H 5.0 %")
     return "\n".join(lines)
-
-
-def degrees(q: np.ndarray) -> list[float]:
-    return [round(math.degrees(x), 3) for x in q]
