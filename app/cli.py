@@ -109,6 +109,60 @@ def cmd_kin(args: argparse.Namespace) -> int:
     return 0 if rep.selection_mutation == 0 else 1
 
 
+def _joints(text: str) -> list[float]:
+    parts = text.split(",")
+    if len(parts) != 6:
+        raise argparse.ArgumentTypeError(f"expected 6 comma-separated joint angles (rad), got {len(parts)}")
+    return [_finite(p) for p in parts]
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from app.planning import planner, plot
+
+    model = _model(args)
+    if len(args.via) != 2:
+        raise UsageError(f"app plan: expected exactly 2 --via points, got {len(args.via)}")
+    if args.rate <= 0:
+        raise UsageError("app plan: --rate must be positive")
+    w = np.array([args.from_, *args.via, args.to])
+    try:
+        result = planner.plan(model, w, args.method)
+    except ValueError as e:
+        raise UsageError(f"app plan: {e}") from None
+    chk = planner.check(model, result.trajectory, w, rate=args.rate)
+    if args.out:
+        t, q, qd, qdd = result.trajectory.grid(args.rate)
+        header = "t," + ",".join(f"q{i}" for i in range(1, 7)) + "," + ",".join(f"qd{i}" for i in range(1, 7)) \
+            + "," + ",".join(f"qdd{i}" for i in range(1, 7))
+        np.savetxt(args.out, np.column_stack([t, q, qd, qdd]), delimiter=",", header=header, comments="",
+                   fmt="%.9g")
+    if args.plot:
+        histories = None
+        if result.history is not None:
+            histories = {result.method: result.history}
+            other = "pso-basic" if args.method != "pso-basic" else "pso"
+            histories[other] = planner.plan(model, w, other).history
+        plot.save(args.plot, result.trajectory, model, histories)
+    summary = {
+        "method": result.method,
+        "duration_s": result.duration,
+        "segment_times_s": result.trajectory.segment_times,
+        "compute_ms": result.compute_s * 1e3,
+        "max_vel_ratio": chk.max_vel_ratio,
+        "max_acc_ratio": chk.max_acc_ratio,
+        "max_tcp_speed": chk.max_tcp_speed,
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{result.method}: {result.duration:.3f} s (segments "
+              + ", ".join(f"{x:.3f}" for x in result.trajectory.segment_times)
+              + f" s), computed in {result.compute_s * 1e3:.1f} ms")
+        print(f"peaks: velocity {100 * chk.max_vel_ratio:.1f} %, acceleration {100 * chk.max_acc_ratio:.1f} % "
+              f"of the limits; TCP {chk.max_tcp_speed:.3f} m/s (limit {model.max_tcp_speed} m/s)")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     try:
         mod = importlib.import_module(f"app.bench.{args.name}")
@@ -146,6 +200,18 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_kin)
 
+    s = sub.add_parser("plan", help="time-optimal joint trajectory through start, 2 via points and goal")
+    s.add_argument("--from", dest="from_", type=_joints, required=True, metavar="Q")
+    s.add_argument("--via", type=_joints, action="append", default=[], metavar="Q")
+    s.add_argument("--to", type=_joints, required=True, metavar="Q")
+    s.add_argument("--method", choices=("pso", "pso-printed", "pso-basic", "optimum", "ruckig", "conventional"),
+                   default="pso")
+    s.add_argument("--out", metavar="FILE.csv", help="samples t,q1..q6,qd1..qd6,qdd1..qdd6")
+    s.add_argument("--rate", type=_finite, default=1000.0, metavar="HZ")
+    s.add_argument("--plot", metavar="FILE.png")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_plan)
+
     s = sub.add_parser("bench", help="benchmarks: one JSON object on stdout")
     s.add_argument("name")
     s.add_argument("rest", nargs=argparse.REMAINDER)
@@ -161,6 +227,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                             format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        logging.getLogger("matplotlib").setLevel(logging.WARNING)
         return args.func(args)
     except UsageError as e:
         print(str(e), file=sys.stderr)

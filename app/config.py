@@ -38,6 +38,7 @@ class ArmConfig:
     joint_max: np.ndarray
     max_velocity: np.ndarray
     max_acceleration: np.ndarray
+    max_jerk: np.ndarray
     max_tcp_speed: float
     ik_weights: np.ndarray
     home: np.ndarray
@@ -176,6 +177,7 @@ def _arm(r: _Reader) -> ArmConfig:
         joint_max=hi,
         max_velocity=r.vector("max_velocity", 6, positive=True),
         max_acceleration=r.vector("max_acceleration", 6, positive=True),
+        max_jerk=r.vector("max_jerk", 6, positive=True),
         max_tcp_speed=r.number("max_tcp_speed", positive=True),
         ik_weights=r.vector("ik_weights", 6, positive=True),
         home=home,

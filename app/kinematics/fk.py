@@ -75,3 +75,42 @@ def jacobian(model: ArmModel, q: Sequence[float], frame: str = "tool") -> np.nda
         jac[:3, i] = np.cross(z, p - o)
         jac[3:, i] = z
     return jac
+
+
+def tool_velocity_batch(model: ArmModel, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+    """Linear velocity of the tool origin, J_v(q)·q̇, for N configurations: (N, 6), (N, 6) → (N, 3).
+
+    Frames are carried as component arrays (R as 9 rows, p as 3) rather than stacked 4×4 products: the
+    planners call this in their inner loops, where numpy's per-call cost dominates.
+    """
+    q = np.asarray(q, dtype=float)
+    n = q.shape[0]
+    one, zero = np.ones(n), np.zeros(n)
+    r = [one, zero, zero, zero, one, zero, zero, zero, one]
+    p = [zero, zero, zero]
+    frames = []
+    for i in range(6):
+        ca, sa = float(np.cos(model.alpha[i])), float(np.sin(model.alpha[i]))
+        th = q[:, i] + model.offset[i]
+        ct, st = np.cos(th), np.sin(th)
+        a, d = float(model.a[i]), float(model.d[i])
+        # p += R·(a, −sa·d, ca·d); R ← R·RotX(α)·RotZ(θ)
+        p = [p[k] + r[3 * k] * a + r[3 * k + 1] * (-sa * d) + r[3 * k + 2] * (ca * d) for k in range(3)]
+        cols = []
+        for k in range(3):
+            r0, r1, r2 = r[3 * k], r[3 * k + 1], r[3 * k + 2]
+            y = r1 * ca + r2 * sa  # row k of R·RotX(α): (r0, y, z)
+            z = r2 * ca - r1 * sa
+            cols.append((r0 * ct + y * st, y * ct - r0 * st, z))
+        r = [cols[k][j] for k in range(3) for j in range(3)]
+        frames.append((p, (r[2], r[5], r[8])))
+    tx, ty, tz = (float(v) for v in model.T_flange_tool[:3, 3])
+    pt = [p[k] + r[3 * k] * tx + r[3 * k + 1] * ty + r[3 * k + 2] * tz for k in range(3)]
+    vx, vy, vz = zero.copy(), zero.copy(), zero.copy()
+    for i, (o, z) in enumerate(frames):
+        dx, dy, dz = pt[0] - o[0], pt[1] - o[1], pt[2] - o[2]
+        w = qd[:, i]
+        vx += (z[1] * dz - z[2] * dy) * w
+        vy += (z[2] * dx - z[0] * dz) * w
+        vz += (z[0] * dy - z[1] * dx) * w
+    return np.stack([vx, vy, vz], axis=1)

@@ -26,6 +26,7 @@ class ArmModel:
     upper: np.ndarray
     max_velocity: np.ndarray
     max_acceleration: np.ndarray
+    max_jerk: np.ndarray
     max_tcp_speed: float
     weights: np.ndarray
     home: np.ndarray
@@ -55,6 +56,7 @@ class ArmModel:
             upper=arm.joint_max.copy(),
             max_velocity=arm.max_velocity.copy(),
             max_acceleration=arm.max_acceleration.copy(),
+            max_jerk=arm.max_jerk.copy(),
             max_tcp_speed=arm.max_tcp_speed,
             weights=arm.ik_weights.copy(),
             home=arm.home.copy(),

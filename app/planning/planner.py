@@ -1,0 +1,90 @@
+"""One entry for every planning method: waypoints in, a JointTrajectory and its figures out."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.kinematics.fk import tool_velocity_batch
+from app.kinematics.model import ArmModel
+from app.planning import poly353, pso, ruckig_backend
+from app.planning.poly353 import Limits
+from app.planning.trajectory import JointTrajectory
+
+METHODS = ("pso", "pso-printed", "pso-basic", "optimum", "ruckig", "conventional")
+_SCHEDULE = {"pso": "improved", "pso-printed": "printed", "pso-basic": "basic"}
+
+
+@dataclass(frozen=True)
+class Plan:
+    method: str
+    trajectory: JointTrajectory
+    compute_s: float
+    history: np.ndarray | None  # swarm: global best after each iteration
+
+    @property
+    def duration(self) -> float:
+        return self.trajectory.duration
+
+
+@dataclass(frozen=True)
+class Check:
+    """A trajectory sampled at `rate`: peaks as ratios to the limits (≤ 1 is within them)."""
+
+    max_vel_ratio: float
+    max_acc_ratio: float
+    max_tcp_speed: float
+    max_tcp_ratio: float
+    via_error_rad: float
+    end_speed: float
+
+
+def conventional_times(model: ArmModel, w: np.ndarray, limits: Limits) -> np.ndarray:
+    """The conventional 3-5-3 the paper compares with: equal segment times, each long enough for the joint
+    with the largest move in any segment to cover it at half its maximum speed; made longer if still
+    infeasible, never shorter."""
+    moves = np.abs(np.diff(w, axis=0)) / limits.velocity  # (3, 6) seconds at full speed
+    t = np.full((1, 3), 2.0 * float(moves.max()))
+    lam = max(1.0, float(poly353.feasible_scale(model, w, t, limits)[0]))
+    return t[0] * lam
+
+
+def plan(model: ArmModel, waypoints: np.ndarray, method: str = "pso", limits: Limits | None = None,
+         settings: pso.SwarmSettings | None = None) -> Plan:
+    limits = Limits.of(model) if limits is None else limits
+    w = poly353.validate(model, waypoints, limits)
+    t0 = time.perf_counter()
+    history = None
+    if method in _SCHEDULE:
+        res = pso.swarm(model, w, _SCHEDULE[method], settings or pso.SwarmSettings(), limits)
+        traj, history = poly353.trajectory(w, res.times), res.history
+    elif method == "optimum":
+        times, _ = pso.optimum(model, w, limits)
+        traj = poly353.trajectory(w, times)
+    elif method == "conventional":
+        _, traj = poly353.stretch_for_tcp(model, w, conventional_times(model, w, limits), limits)
+    elif method == "ruckig":
+        traj = ruckig_backend.plan(model, w, limits)
+    else:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    return Plan(method, traj, time.perf_counter() - t0, history)
+
+
+def check(model: ArmModel, traj: JointTrajectory, waypoints: np.ndarray, limits: Limits | None = None,
+          rate: float = 1000.0) -> Check:
+    limits = Limits.of(model) if limits is None else limits
+    _, q, qd, qdd = traj.grid(rate)
+    tcp = float(np.linalg.norm(tool_velocity_batch(model, q, qd), axis=1).max())
+    vias = traj.starts[1:3]
+    via_q = traj.sample_many(vias)[0]
+    ends = traj.sample_many(np.array([0.0, traj.duration]))
+    return Check(
+        max_vel_ratio=float(np.max(np.abs(qd) / limits.velocity)),
+        max_acc_ratio=float(np.max(np.abs(qdd) / limits.acceleration)),
+        max_tcp_speed=tcp,
+        max_tcp_ratio=tcp / limits.tcp_speed,
+        via_error_rad=float(max(np.abs(via_q - waypoints[1:3]).max(), np.abs(ends[0] - waypoints[[0, 3]]).max())),
+        end_speed=float(np.abs(ends[1]).max()),
+    )

@@ -1,0 +1,126 @@
+"""Trajectories as the control loop will play them: through the points, at rest at the ends, in limits."""
+
+import json
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from app.planning import moves, planner, poly353, pso
+from app.planning.poly353 import Limits
+
+TOL = 1e-9
+
+
+@pytest.fixture(scope="module")
+def move(cfg, arm):
+    return moves.standard_move(cfg, arm)
+
+
+@pytest.fixture(scope="module")
+def plans(arm, move):
+    return {m: planner.plan(arm, move, m) for m in planner.METHODS}
+
+
+def test_353_is_continuous_through_the_via_points_and_rests_at_the_ends(move):
+    times = np.array([0.7, 1.3, 0.9])
+    traj = poly353.trajectory(move, times)
+    eps = 1e-7
+    for k, tv in enumerate(traj.starts[1:3]):
+        before, after = traj.sample(tv - eps), traj.sample(tv + eps)
+        for a, b, tol in zip(before, after, (1e-6, 1e-5, 1e-4), strict=True):
+            assert np.abs(a - b).max() < tol
+        assert np.abs(traj.sample(tv)[0] - move[k + 1]).max() < 1e-12
+    for t, q in ((0.0, move[0]), (traj.duration, move[3])):
+        pos, vel, acc = traj.sample(t)
+        assert np.abs(pos - q).max() < 1e-12 and np.abs(vel).max() < 1e-12 and np.abs(acc).max() < 1e-9
+
+
+def test_analytic_peaks_bound_dense_samples_and_are_attained(move):
+    times = np.array([[0.7, 1.3, 0.9], [0.2, 2.0, 0.4], [1.5, 0.3, 1.1]])
+    vmax, amax = poly353.joint_peaks(move, times)
+    for i, t in enumerate(times):
+        _, _, qd, qdd = poly353.trajectory(move, t).grid(20000.0)
+        dense_v, dense_a = np.abs(qd).max(axis=0), np.abs(qdd).max(axis=0)
+        assert np.all(dense_v <= vmax[i] + 1e-9) and np.allclose(dense_v, vmax[i], rtol=1e-5)
+        assert np.all(dense_a <= amax[i] + 1e-9) and np.allclose(dense_a, amax[i], rtol=1e-3)
+
+
+def test_time_scaling_law(arm, move):
+    t = np.array([[0.7, 1.3, 0.9]])
+    lim = Limits.of(arm)
+    lam = poly353.feasible_scale(arm, move, t, lim)[0]
+    assert poly353.feasible_scale(arm, move, 2 * t, lim)[0] == pytest.approx(lam / 2, rel=1e-12)
+
+
+@pytest.mark.parametrize("method", planner.METHODS)
+def test_every_method_stays_in_limits_at_1khz_and_passes_its_points(arm, move, plans, method):
+    chk = planner.check(arm, plans[method].trajectory, move, rate=1000.0)
+    assert chk.max_vel_ratio <= 1 + TOL and chk.max_acc_ratio <= 1 + TOL and chk.max_tcp_ratio <= 1 + TOL
+    assert chk.via_error_rad < 1e-9 and chk.end_speed == 0.0
+
+
+def test_swarms_reach_the_reference_optimum(plans):
+    opt = plans["optimum"].duration
+    for m in ("pso", "pso-printed", "pso-basic"):
+        assert opt - 1e-6 <= plans[m].duration <= 1.01 * opt
+    assert plans["ruckig"].duration < opt < plans["conventional"].duration
+
+
+def test_swarm_is_seeded_and_deterministic(arm, move):
+    a = pso.swarm(arm, move, settings=pso.SwarmSettings(iterations=30, seed=3))
+    b = pso.swarm(arm, move, settings=pso.SwarmSettings(iterations=30, seed=3))
+    assert np.array_equal(a.times, b.times) and np.array_equal(a.history, b.history)
+    assert np.all(np.diff(a.history) <= 0)
+
+
+def test_learning_factor_schedules():
+    s = pso.SwarmSettings()
+    w1, c1a, c2a = pso.factors("improved", 1, 200, s)
+    w2, c1b, c2b = pso.factors("improved", 200, 200, s)
+    assert c1a > c1b and c2a < c2b and w1 > w2 == pytest.approx(0.4)
+    assert pso.factors("printed", 200, 200, s)[1] > pso.factors("printed", 2, 200, s)[1]
+    assert pso.factors("basic", 7, 200, s) == (0.55, 0.55, 0.55)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda w: w[:3], "expected 4 points"),
+        (lambda w: np.where(np.arange(6) == 2, np.nan, w), "finite"),
+        (lambda w: w + np.array([0, 3.0, 0, 0, 0, 0]), "outside"),
+    ],
+)
+def test_bad_waypoints_are_refused(arm, move, mutate, message):
+    with pytest.raises(ValueError, match=message):
+        planner.plan(arm, mutate(move.copy()), "conventional")
+
+
+def test_non_positive_limits_are_refused(arm, move):
+    bad = Limits(arm.max_velocity * np.array([1, 1, 0, 1, 1, 1]), arm.max_acceleration, arm.max_tcp_speed)
+    with pytest.raises(ValueError, match="velocity limits"):
+        planner.plan(arm, move, "pso", limits=bad)
+
+
+def test_plan_command_writes_csv_json_and_plot(move, tmp_path, capsys):
+    q = [",".join(f"{x:.9f}" for x in row) for row in move]
+    csv, png = tmp_path / "t.csv", tmp_path / "t.png"
+    args = ["plan", "--from", q[0], "--via", q[1], "--via", q[2], "--to", q[3], "--method", "conventional",
+            "--out", str(csv), "--rate", "250", "--plot", str(png), "--json"]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert {"duration_s", "segment_times_s", "compute_ms", "max_vel_ratio", "max_acc_ratio",
+            "max_tcp_speed"} <= set(out)
+    data = np.loadtxt(csv, delimiter=",", skiprows=1)
+    assert data.shape[1] == 19 and data[1, 0] == pytest.approx(1 / 250)
+    assert data[-1, 0] == pytest.approx(out["duration_s"])
+    assert png.stat().st_size > 10_000
+
+
+def test_plan_command_bad_input(move, capsys):
+    q = ",".join("0" for _ in range(6))
+    assert main(["plan", "--from", q, "--via", q, "--to", q]) == 2
+    assert "2 --via" in capsys.readouterr().err
+    assert main(["plan", "--from", "0,0,0", "--via", q, "--via", q, "--to", q]) == 2
+    assert main(["plan", "--from", q, "--via", q, "--via", q, "--to", "9,0,0,0,0,0"]) == 2
+    assert "outside" in capsys.readouterr().err
