@@ -173,6 +173,21 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return mod.main(args.rest, config_path=args.config)
 
 
+def cmd_sim(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from app.sim import dataset
+
+    if args.n < 1:
+        raise UsageError("app sim dataset: --n must be at least 1")
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()):
+        raise UsageError(f"app sim dataset: {out} exists and is not empty; choose a new folder")
+    summary = dataset.write(out, args.n, args.seed, _load_config(args.config), args.disordered)
+    print(json.dumps({"out": str(out), **summary}))
+    return 0
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from app import demo
 
@@ -216,6 +231,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("name")
     s.add_argument("rest", nargs=argparse.REMAINDER)
     s.set_defaults(func=cmd_bench)
+
+    s = sub.add_parser("sim", help="the digital twin's tools")
+    ss = s.add_subparsers(dest="sim_cmd", required=True, parser_class=_Parser)
+    d = ss.add_parser("dataset", help="render a YOLO-format data set of synthetic cuttings")
+    d.add_argument("--out", required=True)
+    d.add_argument("--n", type=int, required=True)
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--disordered", action="store_true", help="cuttings at any yaw, touching or overlapping")
+    s.set_defaults(func=cmd_sim)
 
     s = sub.add_parser("run", help="run the cell")
     s.set_defaults(func=cmd_run)

@@ -1,0 +1,138 @@
+"""Procedural carnation cuttings: the stem, 4–5 opposite leaf pairs, the petiole (the lowest leaf–stem
+junction, where the gripper holds), roots at the cut end; sizes spread as the paper's Table 1.
+
+Geometry is in the cutting's own frame on the belt: u along the stem from the cut end (u = 0) to the tip,
+v across it in the belt plane, h the height above the belt. All lengths in metres.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Part:
+    """A filled polygon of a cutting: vertices (K, 2) in (u, v), its height above the belt, colour (RGB
+    0–255) and kind ('stem', 'leaf', 'root')."""
+
+    poly: np.ndarray
+    height: float
+    color: tuple[float, float, float]
+    kind: str
+    thin: bool = False  # depth cameras lose thin leaves
+
+
+@dataclass(frozen=True)
+class Cutting:
+    length: float
+    stem_major: float  # D, across the stem in the belt plane
+    stem_minor: float  # d, its height lying on the belt
+    petiole_u: float  # distance of the petiole from the cut end along the stem
+    parts: tuple[Part, ...]
+    mass: float = 0.0025
+
+    @property
+    def petiole_local(self) -> np.ndarray:
+        """(u, v, h) of the grasp point: on the stem axis at the petiole."""
+        return np.array([self.petiole_u, 0.0, self.stem_minor / 2])
+
+    @property
+    def stem_end_local(self) -> np.ndarray:
+        return np.array([0.0, 0.0, self.stem_minor / 2])
+
+
+@dataclass(frozen=True)
+class Placed:
+    """A cutting lying on the belt: its cut end at (x, y) in base coordinates, the stem pointing from the
+    cut end along `heading` (rad) towards the tip; `lift` raises it (lying on another cutting)."""
+
+    cutting: Cutting
+    x: float
+    y: float
+    heading: float
+    lift: float = 0.0
+    ident: int = 0
+    extra: dict = field(default_factory=dict)
+
+    def to_world(self, uvh: np.ndarray, belt_height: float) -> np.ndarray:
+        """(N, 3) local (u, v, h) → base (x, y, z)."""
+        uvh = np.atleast_2d(uvh)
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        x = self.x + uvh[:, 0] * c - uvh[:, 1] * s
+        y = self.y + uvh[:, 0] * s + uvh[:, 1] * c
+        return np.stack([x, y, belt_height + self.lift + uvh[:, 2]], axis=1)
+
+    def petiole(self, belt_height: float) -> np.ndarray:
+        return self.to_world(self.cutting.petiole_local, belt_height)[0]
+
+    def stem_end(self, belt_height: float) -> np.ndarray:
+        return self.to_world(self.cutting.stem_end_local, belt_height)[0]
+
+    @property
+    def yaw(self) -> float:
+        """Direction from the petiole towards the cut end (the grasp pose's yaw), in (−π, π]."""
+        return math.atan2(math.sin(self.heading + math.pi), math.cos(self.heading + math.pi))
+
+
+def _leaf(base: np.ndarray, angle: float, length: float, width: float, n: int = 14) -> np.ndarray:
+    """A lanceolate leaf from `base` (u, v) pointing at `angle` in the cutting frame."""
+    t = np.linspace(0.0, 1.0, n)
+    half = width / 2 * np.sin(np.pi * t**0.8) * (1 - 0.3 * t)
+    side = np.concatenate([np.stack([t * length, half], 1), np.stack([t[::-1] * length, -half[::-1]], 1)])
+    c, s = math.cos(angle), math.sin(angle)
+    return base + side @ np.array([[c, s], [-s, c]])
+
+
+def _shade(rgb: tuple[float, float, float], k: float) -> tuple[float, float, float]:
+    return tuple(float(np.clip(x * k, 0, 255)) for x in rgb)
+
+
+def sample(rng: np.random.Generator) -> Cutting:
+    """One cutting with the paper's spread: height ~16 cm, stem section D 6.4 mm, d 4.8 mm."""
+    length = float(np.clip(rng.normal(0.161, 0.009), 0.13, 0.19))
+    D = float(np.clip(rng.normal(0.006425, 0.0004), 0.0052, 0.0076))
+    d = float(np.clip(rng.normal(0.004799, 0.0003), 0.0040, 0.0058))
+    petiole = float(np.clip(rng.normal(0.040, 0.003), 0.032, 0.048))
+    green = np.array([88.0, 128.0, 108.0]) * rng.uniform(0.8, 1.2) + rng.normal(0, 6, 3)
+    stem_rgb = tuple(np.clip(green * np.array([1.15, 1.18, 0.95]), 0, 255))
+    parts: list[Part] = []
+    # Roots: thin pale strands from the cut end, backwards.
+    for _ in range(int(rng.integers(0, 6))):
+        ang = math.pi + rng.normal(0, 0.5)
+        ln = rng.uniform(0.008, 0.03)
+        w = rng.uniform(0.0006, 0.0012)
+        parts.append(Part(_leaf(np.array([0.0, rng.normal(0, D / 4)]), ang, ln, w, 6), 0.0006,
+                          tuple(np.clip(rng.normal([200, 190, 160], 12), 0, 255)), "root", thin=True))
+    # The stem: a flat strip of width D from the cut end to the tip, tapering slightly.
+    u = np.array([0.0, length])
+    half = np.array([D / 2, D / 2 * 0.7])
+    stem = np.concatenate([np.stack([u, half], 1), np.stack([u[::-1], -half[::-1]], 1)])
+    stem_part = Part(stem, d, stem_rgb, "stem")
+    # Nodes: the petiole, then 3–4 more towards the tip, closer together.
+    pairs = int(rng.integers(4, 6))
+    gaps = np.sort(rng.uniform(0.0, 1.0, pairs - 1))[::-1]
+    nodes = petiole + (length - 0.012 - petiole) * np.concatenate([[0.0], np.cumsum(gaps) / gaps.sum()])
+    leaves_below, leaves_above = [], []
+    for k, node in enumerate(nodes):
+        frac = k / max(pairs - 1, 1)
+        ln = rng.uniform(0.045, 0.075) * (1.0 - 0.45 * frac)
+        w = rng.uniform(0.006, 0.009) * (1.0 - 0.3 * frac)
+        for side in (1.0, -1.0):
+            ang = side * rng.uniform(0.25, 0.65)
+            rgb = _shade(tuple(green), rng.uniform(0.85, 1.1))
+            poly = _leaf(np.array([node, side * D * 0.3]), ang, ln, w)
+            # Sometimes a leaf of the lowest pair folds back over the petiole.
+            if k == 0 and rng.random() < 0.12:
+                poly = _leaf(np.array([node, side * D * 0.3]), side * rng.uniform(2.2, 2.9), ln * 0.7, w)
+                leaves_above.append(Part(poly, d + 0.0012, rgb, "leaf", thin=True))
+            elif rng.random() < 0.25:
+                leaves_above.append(Part(poly, d + 0.0008, rgb, "leaf", thin=True))
+            else:
+                leaves_below.append(Part(poly, d * rng.uniform(0.3, 0.8), rgb, "leaf", thin=True))
+    parts.extend(leaves_below)
+    parts.append(stem_part)
+    parts.extend(leaves_above)
+    return Cutting(length, D, d, petiole, tuple(parts))
