@@ -1,0 +1,177 @@
+"""Tracks of cuttings on the belt: a constant-velocity Kalman filter (filterpy) per cutting on (x, y),
+yaw smoothed on the circle, association by the Hungarian method on gated Mahalanobis distances, birth,
+confirmation after a few hits, deletion after misses, the belt's speed from the confirmed tracks, and
+prediction of any track to a future time (where the cutting will be when the gripper arrives).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from scipy.optimize import linear_sum_assignment
+
+from app.perception.localize import CuttingObservation
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    belt_direction: tuple[float, float] = (1.0, 0.0)
+    belt_speed_prior: float = 0.02  # m/s, the configured belt speed
+    accel_sigma: float = 0.02  # m/s², the belt's speed changes (white acceleration)
+    cross_sigma: float = 0.002  # m/s², drift across the belt
+    gate_sigmas: float = 4.0
+    gate_floor: float = 0.006  # m: never gate tighter than this
+    confirm_hits: int = 3
+    max_misses: int = 8
+    yaw_gain: float = 0.3
+
+
+@dataclass(frozen=True)
+class TrackState:
+    """A track at one time: position (m), velocity (m/s), yaw (rad, petiole → cut end; NaN unknown),
+    covariance of (x, y, vx, vy)."""
+
+    ident: int
+    stamp: float
+    xy: np.ndarray
+    velocity: np.ndarray
+    yaw: float
+    yaw_sigma: float
+    cov: np.ndarray
+    hits: int
+    misses: int
+    confirmed: bool
+    z: float
+
+    @property
+    def position_sigma(self) -> float:
+        """1-σ radius of the position (m): sqrt of the covariance's largest eigenvalue."""
+        return float(math.sqrt(max(np.linalg.eigvalsh(self.cov[:2, :2]).max(), 0.0)))
+
+
+@dataclass
+class _Track:
+    ident: int
+    kf: KalmanFilter
+    stamp: float
+    yaw: float
+    yaw_sigma: float
+    z: float
+    hits: int = 1
+    misses: int = 0
+    confirmed: bool = False
+    history: list = field(default_factory=list)
+
+
+def _wrap(a: float) -> float:
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+class Tracker:
+    """State where the world has state: the tracks. Feed it each frame's observations with `update`."""
+
+    def __init__(self, cfg: TrackerConfig | None = None) -> None:
+        self.cfg = cfg or TrackerConfig()
+        self._tracks: list[_Track] = []
+        self._next = 1
+        self._stamp: float | None = None
+
+    def _new_filter(self, obs: CuttingObservation) -> KalmanFilter:
+        kf = KalmanFilter(dim_x=4, dim_z=2)
+        kf.H = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
+        d = np.array(self.cfg.belt_direction, dtype=float)
+        v0 = d / np.linalg.norm(d) * self.belt_speed()
+        kf.x = np.array([obs.petiole.xyz[0], obs.petiole.xyz[1], v0[0], v0[1]])
+        kf.P = np.diag([obs.petiole.cov[0, 0], obs.petiole.cov[1, 1], 0.01**2, 0.005**2])
+        kf.P[:2, :2] = obs.petiole.cov[:2, :2]
+        return kf
+
+    def _predict(self, kf: KalmanFilter, dt: float) -> None:
+        if dt <= 0:
+            return
+        kf.F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+        # White acceleration, larger along the belt than across it.
+        d = np.array(self.cfg.belt_direction, dtype=float)
+        d /= np.linalg.norm(d)
+        n = np.array([-d[1], d[0]])
+        acc = self.cfg.accel_sigma**2 * np.outer(d, d) + self.cfg.cross_sigma**2 * np.outer(n, n)
+        g = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
+        kf.Q = np.kron(g, acc)  # state order (x, y, vx, vy): blocks of (position, velocity)
+        kf.predict()
+
+    def belt_speed(self) -> float:
+        """Median speed along the belt of the confirmed tracks; the configured speed until there are some."""
+        d = np.array(self.cfg.belt_direction, dtype=float)
+        d /= np.linalg.norm(d)
+        speeds = [float(t.kf.x[2:] @ d) for t in self._tracks if t.confirmed and t.hits >= 5]
+        return float(np.median(speeds)) if speeds else self.cfg.belt_speed_prior
+
+    def update(self, observations: list[CuttingObservation], stamp: float) -> list[TrackState]:
+        """Advance every track to `stamp`, associate, correct, give birth and delete. Returns all tracks."""
+        for t in self._tracks:
+            self._predict(t.kf, stamp - t.stamp)
+            t.stamp = stamp
+        self._stamp = stamp
+        n_t, n_o = len(self._tracks), len(observations)
+        matched_t, matched_o = set(), set()
+        if n_t and n_o:
+            cost = np.full((n_t, n_o), 1e9)
+            for i, t in enumerate(self._tracks):
+                s = t.kf.P[:2, :2]
+                for j, o in enumerate(observations):
+                    s_tot = s + o.petiole.cov[:2, :2]
+                    r = o.petiole.xyz[:2] - t.kf.x[:2]
+                    m2 = float(r @ np.linalg.solve(s_tot, r))
+                    if m2 <= self.cfg.gate_sigmas**2 or np.linalg.norm(r) <= self.cfg.gate_floor:
+                        cost[i, j] = m2
+            rows, cols = linear_sum_assignment(cost)
+            for i, j in zip(rows, cols, strict=True):
+                if cost[i, j] < 1e9:
+                    self._correct(self._tracks[i], observations[j])
+                    matched_t.add(i)
+                    matched_o.add(j)
+        for i, t in enumerate(self._tracks):
+            if i not in matched_t:
+                t.misses += 1
+        self._tracks = [t for t in self._tracks if t.misses <= self.cfg.max_misses]
+        for j, o in enumerate(observations):
+            if j not in matched_o:
+                self._tracks.append(_Track(self._next, self._new_filter(o), stamp, o.yaw, o.yaw_sigma,
+                                           float(o.petiole.xyz[2])))
+                self._next += 1
+        return self.tracks()
+
+    def _correct(self, t: _Track, o: CuttingObservation) -> None:
+        t.kf.update(o.petiole.xyz[:2], R=o.petiole.cov[:2, :2])
+        t.hits += 1
+        t.misses = 0
+        t.confirmed = t.confirmed or t.hits >= self.cfg.confirm_hits
+        t.z = 0.8 * t.z + 0.2 * float(o.petiole.xyz[2])
+        if math.isfinite(o.yaw):
+            if not math.isfinite(t.yaw):
+                t.yaw, t.yaw_sigma = o.yaw, o.yaw_sigma
+            else:
+                k = self.cfg.yaw_gain
+                t.yaw = _wrap(t.yaw + k * _wrap(o.yaw - t.yaw))
+                t.yaw_sigma = math.sqrt((1 - k) ** 2 * t.yaw_sigma**2 + k**2 * o.yaw_sigma**2)
+
+    def _state(self, t: _Track, kf_x: np.ndarray, cov: np.ndarray, stamp: float) -> TrackState:
+        return TrackState(t.ident, stamp, kf_x[:2].copy(), kf_x[2:].copy(), t.yaw, t.yaw_sigma, cov.copy(),
+                          t.hits, t.misses, t.confirmed, t.z)
+
+    def tracks(self) -> list[TrackState]:
+        return [self._state(t, t.kf.x, t.kf.P, t.stamp) for t in self._tracks]
+
+    def predict(self, ident: int, stamp: float) -> TrackState:
+        """Where track `ident` will be at `stamp` (its covariance grown accordingly); KeyError if unknown."""
+        for t in self._tracks:
+            if t.ident == ident:
+                dt = stamp - t.stamp
+                kf = KalmanFilter(dim_x=4, dim_z=2)
+                kf.x, kf.P = t.kf.x.copy(), t.kf.P.copy()
+                self._predict(kf, dt)
+                return self._state(t, kf.x, kf.P, stamp)
+        raise KeyError(f"no track {ident}")

@@ -1,0 +1,127 @@
+"""From pixels to grasp targets: back-projection, depth holes, and tracks that keep their identity."""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from app import calibration
+from app.perception.localize import PETIOLE, STEM_END, Localizer, LocalizerConfig, robust_depth
+from app.perception.tracker import Tracker, TrackerConfig
+from app.sim import cuttings, render
+
+
+@dataclass(frozen=True)
+class Det:
+    cls: int
+    conf: float
+    grasp: tuple[float, float]
+
+
+@pytest.fixture(scope="module")
+def cam():
+    return calibration.load_camera()
+
+
+@pytest.fixture(scope="module")
+def T():
+    return calibration.load_handeye().T_base_camera
+
+
+def test_back_projection_matches_a_hand_computation(cam, T, cfg):
+    loc = Localizer(cam, T, LocalizerConfig(cfg.belt.height))
+    # The principal point sees straight down the optical axis: base (tx, ty, tz − Z).
+    depth = np.zeros((cam.height, cam.width), np.uint16)
+    depth[500:525, 628:653] = 588  # mm: the top of a stem lying on another cutting, 7 mm above the belt
+    p = loc.point(640.0, 512.0, depth)
+    z = 0.588 + 0.0024
+    assert p.source == "depth"
+    assert np.allclose(p.xyz, [T[0, 3], T[1, 3], T[2, 3] - z], atol=1e-6)
+    depth[500:525, 628:653] = 595  # on the belt: depth and plane agree and are fused
+    p = loc.point(640.0, 512.0, depth)
+    assert p.source == "fused" and abs(p.xyz[2] - (cfg.belt.height + 0.0024)) < 0.0005
+    # Off axis: x = (u − cx)/fx · Z after undistortion; with no depth the belt plane gives Z.
+    u, v = 900.0, 300.0
+    xy = cam.undistort(np.array([[u, v]]))[0]
+    zp = T[2, 3] - (cfg.belt.height + 0.0024)
+    q = loc.point(u, v, None)
+    assert q.source == "plane"
+    assert np.allclose(q.xyz, T[:3, :3] @ np.array([xy[0] * zp, xy[1] * zp, zp]) + T[:3, 3], atol=1e-9)
+
+
+def test_depth_holes_and_outliers_are_rejected():
+    d = np.zeros((20, 20), np.uint16)
+    d[5:15, 5:15] = 600
+    d[9, 9] = 0
+    d[10, 10] = 0
+    d[8, 8] = 900  # a speck of wrong depth
+    z, sd, n = robust_depth(d, 10, 10, 7)
+    assert z == pytest.approx(0.600) and n == 49 - 3 and sd < 0.001
+    assert robust_depth(np.zeros((20, 20), np.uint16), 10, 10, 7)[2] == 0
+
+
+def test_frame_with_no_valid_depth_uses_the_belt_plane(cam, T, cfg):
+    loc = Localizer(cam, T, LocalizerConfig(cfg.belt.height))
+    p = loc.point(700.0, 600.0, np.zeros((cam.height, cam.width), np.uint16))
+    assert p.source == "plane" and p.xyz[2] == pytest.approx(cfg.belt.height + 0.0024)
+
+
+def test_rendered_cuttings_localise_within_a_millimetre_and_give_their_yaw(cam, T, cfg):
+    rng = np.random.default_rng(4)
+    rend = render.Renderer(cam, T, cfg.belt.height, seed=2)
+    loc = Localizer(cam, T, LocalizerConfig(cfg.belt.height))
+    errs, yaw_errs = [], []
+    for k in range(4):
+        heading = rng.uniform(-math.pi, math.pi)
+        placed = [cuttings.Placed(cuttings.sample(rng), -0.05 + 0.1 * k, 0.30, heading, ident=k)]
+        frame, truths = rend.render(placed, rng)
+        tr = truths[0]
+        dets = [Det(PETIOLE, 0.9, tr.petiole_px), Det(STEM_END, 0.9, tr.stem_end_px)]
+        (obs,) = loc.observe(dets, frame.depth, 0.0)
+        errs.append(np.abs(obs.petiole.xyz - np.array(tr.petiole_xyz)))
+        yaw_errs.append(abs(math.atan2(math.sin(obs.yaw - tr.yaw), math.cos(obs.yaw - tr.yaw))))
+    assert np.max(errs) < 1.0e-3
+    assert np.degrees(max(yaw_errs)) < 1.0
+
+
+def _observe_belt(loc, rend, rng, placed_at, t, belt_speed, hide=()):
+    moved = [cuttings.Placed(p.cutting, p.x + belt_speed * t, p.y, p.heading, ident=p.ident) for p in placed_at]
+    frame, truths = rend.render(moved, rng)
+    dets = []
+    for tr in truths:
+        if tr.ident in hide:
+            continue
+        dets += [Det(PETIOLE, 0.9, tr.petiole_px), Det(STEM_END, 0.9, tr.stem_end_px)]
+    return loc.observe(dets, frame.depth, t), {tr.ident: tr for tr in truths}
+
+
+def test_a_cutting_lost_for_some_frames_is_found_again_with_its_identity(cam, T, cfg):
+    rng = np.random.default_rng(8)
+    rend = render.Renderer(cam, T, cfg.belt.height, seed=3)
+    loc = Localizer(cam, T, LocalizerConfig(cfg.belt.height))
+    tracker = Tracker(TrackerConfig(belt_speed_prior=0.03))
+    placed = [cuttings.Placed(cuttings.sample(rng), -0.20, 0.30, 0.0, ident=0),
+              cuttings.Placed(cuttings.sample(rng), -0.05, 0.34, math.pi, ident=1)]
+    ids: dict[int, set] = {0: set(), 1: set()}
+    dt, speed = 0.1, 0.04
+    for k in range(30):
+        t = k * dt
+        hide = {1} if 10 <= k < 15 else set()  # cutting 1 hidden (a leaf over it, the arm) for 0.5 s
+        obs, truth = _observe_belt(loc, rend, rng, placed, t, speed, hide)
+        tracks = tracker.update(obs, t)
+        for tr in truth.values():
+            if tr.ident in hide:
+                continue
+            near = min(tracks, key=lambda s: np.linalg.norm(s.xy - tr.petiole_xyz[:2]))
+            assert np.linalg.norm(near.xy - tr.petiole_xyz[:2]) < 0.003
+            if k > 3:
+                ids[tr.ident].add(near.ident)
+    assert len(ids[0]) == 1 and len(ids[1]) == 1 and ids[0] != ids[1]
+    assert tracker.belt_speed() == pytest.approx(speed, abs=0.002)
+    # Prediction one second ahead against where the cutting then is.
+    (track,) = [s for s in tracker.tracks() if s.ident in ids[0]]
+    ahead = tracker.predict(track.ident, track.stamp + 1.0)
+    truth_then = np.array(placed[0].petiole(cfg.belt.height)[:2]) + [speed * (track.stamp + 1.0), 0.0]
+    assert np.linalg.norm(ahead.xy - truth_then) < 0.002
+    assert ahead.position_sigma > track.position_sigma
