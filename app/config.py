@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -85,9 +85,15 @@ class CellConfig:
     belt: BeltConfig
     tray: TrayConfig
     insertion: InsertionConfig
+    # The whole parsed file: subsystems read their own sections through `section(name)`.
+    tables: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    def section(self, name: str) -> Reader:
+        """A Reader over the top-level table `name` ([bus], [detector], …) that names keys in errors."""
+        return Reader(self.path, self.tables, "").section(name)
 
 
-class _Reader:
+class Reader:
     """Typed access to a parsed TOML table that names the dotted key in every error."""
 
     def __init__(self, path: Path | str, table: dict[str, Any], prefix: str = "") -> None:
@@ -101,11 +107,20 @@ class _Reader:
             raise ConfigError(self.path, self._key(key), f"{expected} (missing)")
         return self.table[key]
 
-    def section(self, key: str) -> _Reader:
+    def has(self, key: str) -> bool:
+        return key in self.table
+
+    def boolean(self, key: str) -> bool:
+        v = self._get(key, "true or false")
+        if not isinstance(v, bool):
+            raise ConfigError(self.path, self._key(key), "true or false", v)
+        return v
+
+    def section(self, key: str) -> Reader:
         value = self._get(key, "a table")
         if not isinstance(value, dict):
             raise ConfigError(self.path, self._key(key), "a table", value)
-        return _Reader(self.path, value, f"{self._key(key)}.")
+        return Reader(self.path, value, f"{self._key(key)}.")
 
     def number(self, key: str, *, positive: bool = False, nonneg: bool = False) -> float:
         what = "a positive number" if positive else "a non-negative number" if nonneg else "a number"
@@ -157,7 +172,7 @@ class _Reader:
         return np.array(v, dtype=float)
 
 
-def _arm(r: _Reader) -> ArmConfig:
+def _arm(r: Reader) -> ArmConfig:
     mdh = r.matrix("mdh", 6, 4)
     mdh[:, 0] = np.radians(mdh[:, 0])
     mdh[:, 3] = np.radians(mdh[:, 3])
@@ -186,7 +201,7 @@ def _arm(r: _Reader) -> ArmConfig:
 
 def parse(table: dict[str, Any], path: Path | str = "<memory>") -> CellConfig:
     """Validate a parsed TOML table into a CellConfig."""
-    r = _Reader(path, table)
+    r = Reader(path, table)
     tool = r.section("tool")
     layout = r.section("layout")
     belt = layout.section("belt")
@@ -203,6 +218,7 @@ def parse(table: dict[str, Any], path: Path | str = "<memory>") -> CellConfig:
     if not depth_range[0] <= depth <= depth_range[1]:
         raise ConfigError(path, "insertion.depth", f"within {list(depth_range)}", depth)
     return CellConfig(
+        tables=table,
         path=str(path),
         arm=_arm(r.section("arm")),
         tool=ToolConfig(xyz=tool.vector("xyz", 3), rpy=tool.vector("rpy", 3)),
