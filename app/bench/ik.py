@@ -106,6 +106,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
 
     out = {"single_solve_us": round(single, 3), "batch_poses_per_s": round(statistics.median(rates)),
            "max_roundtrip_error_m": err_m, "max_roundtrip_error_rad": err_rad, "poses": poses.shape[0]}
+    out["ik_kernel"] = ik.KERNEL
 
     try:
         from scipy.spatial.transform import RigidTransform

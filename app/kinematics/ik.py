@@ -13,20 +13,42 @@ Singular poses get a deterministic choice, taken from `ref` (the current joint s
 Every solution is wrapped into the joint ranges where a representative fits; a joint whose range is
 wider than 2π (J6: ±360°) gives one solution per representative that fits.
 
-The scalar path (`solve`) is plain Python floats: for one pose that is faster than numpy, whose per-call
-overhead would dominate. `solve_batch` is the vectorised numpy path for many poses.
+The scalar path (`solve`) runs in the C kernel `_ikc` (built by `python -m app.kinematics.build`), a
+line-by-line transcription of `_solve_py`, which stays the readable reference and the fallback where the
+kernel is not built (`KERNEL` says which runs). `_solve_py` is plain Python floats: for one pose that is
+faster than numpy, whose per-call overhead would dominate. `solve_batch` is the vectorised numpy path for
+many poses.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Sequence
 from math import atan2, cos, sin, sqrt
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
 from app.kinematics.model import ArmModel
+
+
+def _load_kernel():
+    """The compiled kernel of `solve` (app.kinematics._ikc), or None: not built, or built from another
+    version of _ikc.c than the one beside it (a build not redone after a change), so `_solve_py` runs."""
+    try:
+        from app.kinematics import _ikc
+    except ImportError:
+        return None
+    src = Path(__file__).with_name("_ikc.c")
+    if src.exists() and getattr(_ikc, "SOURCE_SHA256", None) != hashlib.sha256(src.read_bytes()).hexdigest():
+        return None
+    return _ikc
+
+
+_ikc = _load_kernel()
+KERNEL = "python" if _ikc is None else "c"  # which runs `solve`, for the benchmark's report
 
 PI = math.pi
 TWO_PI = 2.0 * math.pi
@@ -52,7 +74,7 @@ class _Solver:
     """Constants of one model, unpacked to floats once."""
 
     __slots__ = ("a2", "a3", "d1", "d3", "d4", "d6", "off", "lo", "hi", "wide", "rtf", "wvec", "rot_tool",
-                 "model")
+                 "model", "kernel")
 
     def __init__(self, model: ArmModel) -> None:
         self.model = model
@@ -68,6 +90,8 @@ class _Solver:
         self.rot_tool = not np.allclose(t_tf[:3, :3], np.eye(3), atol=1e-15)
         w = t_tf[:3, :3] @ np.array([0.0, 0.0, -self.d6]) + t_tf[:3, 3]
         self.wvec = tuple(float(x) for x in w)
+        # These constants packed for the C kernel once, so that it looks nothing up per call.
+        self.kernel = None if _ikc is None else _ikc.pack(self)
 
 
 _cache: dict[int, _Solver] = {}
@@ -98,7 +122,14 @@ def solve(model: ArmModel, pose: np.ndarray, frame: str = "tool",
 
     Each branch appears once per representative that fits the ranges, or once (wrapped to [−π, π),
     within_limits False) where none fits. Raises Unreachable when the wrist centre is out of reach.
+    Runs the C kernel where it is built (the same results as `_solve_py`, bit for bit), else `_solve_py`.
     """
+    return _kernel_solve(model, pose, frame, ref)
+
+
+def _solve_py(model: ArmModel, pose: np.ndarray, frame: str = "tool",
+              ref: Sequence[float] | None = None) -> list[IKSolution]:
+    """`solve` in Python: the reference that the C kernel `_ikc` transcribes, and its fallback."""
     s = _solver(model)
     rows = pose.tolist() if isinstance(pose, np.ndarray) else [list(r) for r in pose]
     if len(rows) != 4 or len(rows[0]) != 4 or len(rows[1]) != 4 or len(rows[2]) != 4:
@@ -246,6 +277,15 @@ def solve(model: ArmModel, pose: np.ndarray, frame: str = "tool",
                 else:
                     append(new(IKSolution, ((q1, q2, q3, b4, b5, b6), False, br)))
     return out
+
+
+if _ikc is None:
+    _kernel_solve = _solve_py
+else:
+    # The kernel builds and raises these; poses it does not read itself (not a float64 4×4 array or
+    # nested lists of floats) it hands to _solve_py; a model's constants it takes from its _Solver.
+    _ikc.init(IKSolution, Unreachable, np.ndarray, _solve_py, lambda model: _solver(model).kernel)
+    _kernel_solve = _ikc.solve
 
 
 def _representatives(q: tuple[float, ...], wide: tuple[int, ...], lo: tuple[float, ...],
