@@ -1,0 +1,1 @@
+"""Perception: what the fixed RGB-D camera sees on the belt."""

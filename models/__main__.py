@@ -1,0 +1,65 @@
+"""python -m models …: import a yolov5 checkpoint into our weights file, export our weights to ONNX.
+
+  python -m models import best.pt detector.pt [--input-shape H W]
+  python -m models export detector.pt --onnx detector.onnx [--opset 17]
+
+Bad input gives one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from models import processing, runtime, weights
+from models.yolov5_import import import_checkpoint
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, no usage dump
+        raise _UsageError(f"{self.prog}: {message}")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="models", description="YOLOv5 detector: checkpoint import and ONNX export")
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    s = sub.add_parser("import", help="a yolov5 train.py checkpoint (.pt) → our weights file")
+    s.add_argument("src")
+    s.add_argument("out")
+    s.add_argument("--input-shape", nargs=2, type=int, metavar=("H", "W"), default=processing.DEFAULT_INPUT_HW,
+                   help=f"the letterbox input every backend will use (default {processing.DEFAULT_INPUT_HW})")
+    s = sub.add_parser("export", help="our weights file → ONNX (decode included, fixed input shape)")
+    s.add_argument("weights")
+    s.add_argument("--onnx", required=True, metavar="OUT.onnx")
+    s.add_argument("--opset", type=int, default=runtime.DEFAULT_OPSET)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = _parser().parse_args(argv)
+        if args.cmd == "import":
+            model, names = import_checkpoint(args.src)
+            meta = weights.meta_of(model, names, tuple(args.input_shape), f"yolov5 checkpoint {args.src}")
+            weights.save(args.out, model, meta)
+            print(f"{args.out}: {model.nc} classes {names}, input {meta.input_hw[1]}×{meta.input_hw[0]} (w×h)")
+        else:
+            model, meta = weights.load(args.weights)
+            runtime.export_onnx(model, meta, args.onnx, args.opset)
+            print(f"{args.onnx}: opset {args.opset}, input 1×3×{meta.input_hw[0]}×{meta.input_hw[1]}")
+        return 0
+    except (_UsageError, ValueError) as e:  # CheckpointError and WeightsError are ValueErrors
+        print(str(e).splitlines()[0], file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"models: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,103 @@
+"""Our weights file: the network's tensors plus JSON metadata, loaded without running pickled code.
+
+The file is torch's zip format written by torch.save of a plain dict
+{"format": FORMAT, "meta": <JSON text>, "state_dict": {name: fp32 tensor}} and read back with
+torch.load(weights_only=True), whose unpickler builds only tensors and plain containers and refuses any other
+global. So a weights file from anywhere can be loaded safely: it cannot run code. (.safetensors would give the
+same guarantee but adds a dependency; .npz would lose the dtype of integer buffers and torch's zero-copy load.)
+
+The metadata is everything needed to rebuild and run the network: the yolov5 config (models/yolov5s.py layout,
+with the anchors actually trained), the class names, the input shape (h, w) every backend letterboxes to, the
+strides and where the weights came from ("random", "yolov5 checkpoint best.pt", …).
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from models.yolo import DetectionModel
+
+FORMAT = "cuttage-detector-weights/1"
+
+
+class WeightsError(ValueError):
+    """A weights file that cannot be used; the message names the file and why."""
+
+
+@dataclass(frozen=True)
+class ModelMeta:
+    cfg: dict[str, Any]
+    names: list[str]
+    input_hw: tuple[int, int]
+    stride: list[int]
+    source: str
+
+    def to_json(self) -> str:
+        return json.dumps({"cfg": self.cfg, "names": self.names, "input_hw": list(self.input_hw),
+                           "stride": self.stride, "source": self.source})
+
+    @classmethod
+    def from_json(cls, text: str) -> ModelMeta:
+        d = json.loads(text)
+        return cls(cfg=d["cfg"], names=list(d["names"]), input_hw=(int(d["input_hw"][0]), int(d["input_hw"][1])),
+                   stride=[int(s) for s in d["stride"]], source=str(d["source"]))
+
+
+def check_input_hw(input_hw: tuple[int, int], max_stride: int) -> tuple[int, int]:
+    """input_hw as ints, or ValueError unless both sides are positive multiples of the network's largest stride."""
+    h, w = (int(v) for v in input_hw)
+    if h <= 0 or w <= 0 or h % max_stride or w % max_stride:
+        raise ValueError(f"input shape {h}×{w} (h×w) must be positive multiples of the stride {max_stride}")
+    return h, w
+
+
+def meta_of(model: DetectionModel, names: list[str], input_hw: tuple[int, int], source: str) -> ModelMeta:
+    """The metadata of a model; the config's anchors are replaced by the model's own (AutoAnchor may change them)."""
+    if len(names) != model.nc:
+        raise ValueError(f"{len(names)} class names for a model of {model.nc} classes")
+    stride = [int(s) for s in model.stride.tolist()]
+    detect = model.model[-1]
+    cfg = dict(model.yaml)
+    cfg["anchors"] = [[round(v, 4) for v in row] for row in
+                      (detect.anchors.float().cpu() * detect.stride.float().cpu().view(-1, 1, 1)).view(detect.nl, -1)
+                      .tolist()]
+    return ModelMeta(cfg=cfg, names=[str(n) for n in names], input_hw=check_input_hw(input_hw, max(stride)),
+                     stride=stride, source=source)
+
+
+def save(path: str | Path, model: DetectionModel, meta: ModelMeta) -> None:
+    """Write model's tensors (fp32, CPU) and meta to path."""
+    state = {k: (v.float() if v.is_floating_point() else v).detach().cpu().contiguous().clone()
+             for k, v in model.state_dict().items()}
+    torch.save({"format": FORMAT, "meta": meta.to_json(), "state_dict": state}, Path(path))
+
+
+def load(path: str | Path) -> tuple[DetectionModel, ModelMeta]:
+    """The model (eval mode, fp32, CPU) and metadata in a weights file written by save(); never runs pickled code."""
+    path = Path(path)
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        # Not torch's message: it suggests weights_only=False, the very thing this format exists to avoid.
+        raise WeightsError(f"{path}: not a weights file of ours (the safe loader refused it); a yolov5 checkpoint "
+                           "is converted with `python -m models import`") from None
+    except (OSError, RuntimeError, EOFError) as e:
+        raise WeightsError(f"{path}: cannot read ({e})") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise WeightsError(f"{path}: not a weights file of ours (format {FORMAT!r} expected)")
+    try:
+        meta = ModelMeta.from_json(blob["meta"])
+        model = DetectionModel(meta.cfg)
+        model.load_state_dict(blob["state_dict"], strict=True)
+        check_input_hw(meta.input_hw, int(model.stride.max()))
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise WeightsError(f"{path}: inconsistent weights file ({str(e).splitlines()[0]})") from None
+    if len(meta.names) != model.nc:
+        raise WeightsError(f"{path}: {len(meta.names)} class names for {model.nc} classes")
+    return model.eval(), meta
