@@ -1,5 +1,6 @@
 """python -m app bench plan: the standard move of the default cell (belt pick → lift → above a tray cell →
-inserted) planned by every method; compute time of the improved swarm; convergence against the optimum."""
+inserted) planned by every method; compute time of the improved swarm (and whether its C kernel ran);
+convergence against the optimum."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import numpy as np
 
 from app import config
 from app.kinematics.model import ArmModel
-from app.planning import moves, planner
+from app.planning import moves, planner, poly353
 from app.planning.pso import SwarmSettings
 
 
@@ -33,6 +34,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     checks = {m: planner.check(model, pl.trajectory, w) for m, pl in plans.items()}
     out = {
         "pso_ms": statistics.median(times) * 1e3,
+        "plan_kernel": poly353.KERNEL,  # "c": the compiled kernel ran the swarm (app.kinematics.build)
         "pso_duration_s": plans["pso"].duration,
         "pso_basic_duration_s": plans["pso-basic"].duration,
         "pso_printed_duration_s": plans["pso-printed"].duration,

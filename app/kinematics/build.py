@@ -1,7 +1,11 @@
-"""python -m app.kinematics.build: compile the C IK kernel (_ikc.c) into an extension module beside it.
+"""python -m app.kinematics.build: compile the C kernels into extension modules beside their sources.
+
+- app/kinematics/_ikc.c: the single-pose IK (ik.solve);
+- app/planning/_plan353c.c: the 3-5-3 joint scale, TCP peak and swarm fitness (poly353, pso).
 
 Uses the system C compiler ($CC, else the one Python was built with, else cc or gcc) and Python's own
-headers; no setuptools. Without a compiler it says so and exits 1: ik.solve then stays pure Python.
+headers; no setuptools. Without a compiler it says so and exits 1: the pure Python paths then run. Each
+kernel carries its source's SHA-256, and its module leaves a build of another version of it unused.
 """
 
 from __future__ import annotations
@@ -13,15 +17,38 @@ import shutil
 import subprocess
 import sys
 import sysconfig
+from dataclasses import dataclass
 from pathlib import Path
 
-SOURCE = Path(__file__).with_name("_ikc.c")
+_APP = Path(__file__).resolve().parent.parent
+
+
+@dataclass(frozen=True)
+class Kernel:
+    source: Path
+    digest_macro: str  # the C macro that receives the source's SHA-256
+    flags: tuple[str, ...] = ()  # after FLAGS
+
+    @property
+    def name(self) -> str:
+        return self.source.stem
+
+    def target(self) -> Path:
+        return self.source.with_name(self.name + sysconfig.get_config_var("EXT_SUFFIX"))
+
+
+KERNELS = (
+    Kernel(_APP / "kinematics" / "_ikc.c", "IKC_SOURCE_SHA256"),
+    # -O3: the planning kernel's loops over joints and samples unrolled (no change to any result).
+    Kernel(_APP / "planning" / "_plan353c.c", "PLAN353C_SOURCE_SHA256", ("-O3",)),
+)
+SOURCE = KERNELS[0].source  # the IK kernel's, as before there were two
 # -ffp-contract=off: no fused multiply-add, which would round a·b + c once where Python rounds twice.
 FLAGS = ["-O2", "-shared", "-fPIC", "-ffp-contract=off"]
 
 
 def target() -> Path:
-    return SOURCE.with_name("_ikc" + sysconfig.get_config_var("EXT_SUFFIX"))
+    return KERNELS[0].target()
 
 
 def find_compiler() -> list[str] | None:
@@ -34,31 +61,37 @@ def find_compiler() -> list[str] | None:
     return None
 
 
-def main() -> int:
-    cc = find_compiler()
-    if cc is None:
-        print("app.kinematics.build: no C compiler found ($CC, sysconfig CC, cc, gcc); "
-              "ik.solve stays pure Python", file=sys.stderr)
-        return 1
-    out = target()
+def build(cc: list[str], kernel: Kernel) -> bool:
+    out = kernel.target()
     # Build beside the target and rename: a process that has the old module loaded keeps its mapping.
-    # (The temporary name matches the .gitignore pattern _ikc*.so, and no import looks for it.)
-    tmp = out.with_name(f"_ikc.building-{os.getpid()}.so")
-    # The source's digest goes into the module: ik.py leaves a build of another version unused.
-    digest = hashlib.sha256(SOURCE.read_bytes()).hexdigest()
-    cmd = [*cc, *FLAGS, f'-DIKC_SOURCE_SHA256="{digest}"']
+    # (The temporary name matches the target's .so pattern, and no import looks for it.)
+    tmp = out.with_name(f"{kernel.name}.building-{os.getpid()}.so")
+    # The source's digest goes into the module: its Python side leaves a build of another version unused.
+    digest = hashlib.sha256(kernel.source.read_bytes()).hexdigest()
+    cmd = [*cc, *FLAGS, *kernel.flags, f'-D{kernel.digest_macro}="{digest}"']
     if sys.platform == "darwin":
         cmd += ["-undefined", "dynamic_lookup"]
-    cmd += [f"-I{sysconfig.get_paths()['include']}", str(SOURCE), "-o", str(tmp), "-lm"]
+    cmd += [f"-I{sysconfig.get_paths()['include']}", str(kernel.source), "-o", str(tmp), "-lm"]
     print(shlex.join(cmd))
     done = subprocess.run(cmd)
     if done.returncode != 0:
         tmp.unlink(missing_ok=True)
-        print(f"app.kinematics.build: the compiler failed (exit {done.returncode})", file=sys.stderr)
-        return 1
+        print(f"app.kinematics.build: the compiler failed on {kernel.source.name} (exit {done.returncode})",
+              file=sys.stderr)
+        return False
     os.replace(tmp, out)
     print(f"app.kinematics.build: built {out}")
-    return 0
+    return True
+
+
+def main() -> int:
+    cc = find_compiler()
+    if cc is None:
+        print("app.kinematics.build: no C compiler found ($CC, sysconfig CC, cc, gcc); "
+              "ik.solve and the 3-5-3 planning stay pure Python", file=sys.stderr)
+        return 1
+    ok = [build(cc, k) for k in KERNELS]  # every kernel, even after one fails
+    return 0 if all(ok) else 1
 
 
 if __name__ == "__main__":

@@ -55,8 +55,15 @@ def plan(model: ArmModel, waypoints: np.ndarray, method: str = "pso", limits: Li
          settings: pso.SwarmSettings | None = None) -> Plan:
     limits = Limits.of(model) if limits is None else limits
     w = poly353.validate(model, waypoints, limits)
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     t0 = time.perf_counter()
     history = None
+    if np.ptp(w, axis=0).max() < 1e-12:  # nothing to move: the arm stays, for no time
+        coeffs = np.zeros((6, 4))
+        coeffs[:, 0] = w[0]
+        still = JointTrajectory((poly353.PolySegment(coeffs, 0.0),))
+        return Plan(method, still, time.perf_counter() - t0, None)
     if method in _SCHEDULE:
         res = pso.swarm(model, w, _SCHEDULE[method], settings or pso.SwarmSettings(), limits)
         traj, history = poly353.trajectory(w, res.times), res.history
@@ -65,10 +72,8 @@ def plan(model: ArmModel, waypoints: np.ndarray, method: str = "pso", limits: Li
         traj = poly353.trajectory(w, times)
     elif method == "conventional":
         _, traj = poly353.stretch_for_tcp(model, w, conventional_times(model, w, limits), limits)
-    elif method == "ruckig":
-        traj = ruckig_backend.plan(model, w, limits)
     else:
-        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+        traj = ruckig_backend.plan(model, w, limits)
     return Plan(method, traj, time.perf_counter() - t0, history)
 
 

@@ -9,11 +9,20 @@ triples at once (the swarm's particles).
 
 Scaling every time by λ scales velocity by 1/λ and acceleration by 1/λ² (and the TCP speed by 1/λ), so
 for any time ratios the smallest feasible scale is known exactly: `feasible_scale`.
+
+`joint_peaks`, `joint_scale`, `tcp_peak` and the 1 kHz check of `stretch_for_tcp` (and the swarm's inner
+loop, see pso) run in the C kernel `_plan353c` (built by `python -m app.kinematics.build`) where it is
+built; the numpy functions (`_joint_peaks_py`, `_joint_scale_py`, `_tcp_peak_py`, with `quintic_peaks` and
+`coefficients`, and the grid of JointTrajectory) stay the readable reference and the fallback (`KERNEL`
+says which runs). The TCP speeds and the acceleration peaks agree bit for bit, the velocity peaks (whose
+extrema the kernel finds by another root method) to ~1e-14 relative.
 """
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -22,6 +31,23 @@ from app.kinematics.model import ArmModel
 from app.planning.trajectory import JointTrajectory, PolySegment
 
 TCP_SAMPLES = 12  # per segment, for the TCP speed inside the optimisers; the final check is at 1 kHz
+
+
+def _load_kernel():
+    """The compiled kernel (app.planning._plan353c), or None: not built, or built from another version of
+    _plan353c.c than the one beside it (a build not redone after a change), so the numpy reference runs."""
+    try:
+        from app.planning import _plan353c
+    except ImportError:
+        return None
+    src = Path(__file__).with_name("_plan353c.c")
+    if src.exists() and getattr(_plan353c, "SOURCE_SHA256", None) != hashlib.sha256(src.read_bytes()).hexdigest():
+        return None
+    return _plan353c
+
+
+_plan353c = _load_kernel()
+KERNEL = "python" if _plan353c is None else "c"  # which runs the planning's inner loops, for the benchmark
 
 
 @dataclass(frozen=True)
@@ -58,11 +84,15 @@ def validate(model: ArmModel, waypoints: np.ndarray, limits: Limits) -> np.ndarr
 
 
 def coefficients(w: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Ascending-power coefficients in local time for times (P, 3): (P, 6, 4), (P, 6, 6), (P, 6, 4)."""
+    """Ascending-power coefficients in local time for times (P, 3): (P, 6, 4), (P, 6, 6), (P, 6, 4).
+
+    Cubes and higher powers are plain products (t * t * t), not x**3: numpy's pow is SIMD code whose last
+    bit depends on the CPU, and the C kernel repeats these products bit for bit (which matters where the
+    evaluation is ill-conditioned: extreme time ratios)."""
     t1, t2, t3 = (times[:, i : i + 1] for i in range(3))
     q0, q1, q2, q3 = w
     h1, h3 = q1 - q0, q3 - q2
-    k1, k3 = h1 / t1**3, h3 / t3**3
+    k1, k3 = h1 / (t1 * t1 * t1), h3 / (t3 * t3 * t3)
     v1, a1 = 3.0 * h1 / t1, 6.0 * h1 / t1**2
     v2, a2 = 3.0 * h3 / t3, -6.0 * h3 / t3**2
     p = times.shape[0]
@@ -73,9 +103,12 @@ def coefficients(w: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarr
     h, T = q2 - q1, t2
     c2 = np.empty((p, 6, 6))
     c2[..., 0], c2[..., 1], c2[..., 2] = q1, v1, a1 / 2.0
-    c2[..., 3] = (20 * h - (8 * v2 + 12 * v1) * T - (3 * a1 - a2) * T**2) / (2 * T**3)
-    c2[..., 4] = (-30 * h + (14 * v2 + 16 * v1) * T + (3 * a1 - 2 * a2) * T**2) / (2 * T**4)
-    c2[..., 5] = (12 * h - 6 * (v2 + v1) * T + (a2 - a1) * T**2) / (2 * T**5)
+    T3 = T * T * T
+    T4 = T3 * T
+    T5 = T4 * T
+    c2[..., 3] = (20 * h - (8 * v2 + 12 * v1) * T - (3 * a1 - a2) * T**2) / (2 * T3)
+    c2[..., 4] = (-30 * h + (14 * v2 + 16 * v1) * T + (3 * a1 - 2 * a2) * T**2) / (2 * T4)
+    c2[..., 5] = (12 * h - 6 * (v2 + v1) * T + (a2 - a1) * T**2) / (2 * T5)
     return c1, c2, c3
 
 
@@ -138,7 +171,9 @@ def quintic_peaks(c2: np.ndarray, t2: np.ndarray) -> tuple[np.ndarray, np.ndarra
     """
     p = c2.shape[0]
     T = t2.reshape(p, 1, 1)
-    pw = T ** np.arange(6)
+    pw = np.ones((p, 1, 6))
+    pw[..., 1:] = T
+    pw = np.cumprod(pw, axis=2)  # T**k as the products T·T·…, as in `coefficients`
     cu = (c2 * pw).reshape(-1, 6)  # coefficients in u
     vel = cu[:, 1:] * np.arange(1, 6)  # dq/du, degree 4
     acc = vel[:, 1:] * np.arange(1, 5)  # degree 3
@@ -151,8 +186,8 @@ def quintic_peaks(c2: np.ndarray, t2: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return vmax / T[:, :, 0], amax / T[:, :, 0] ** 2
 
 
-def joint_peaks(w: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact max |qd| and |qdd| per joint over the whole trajectory, (P, 6) each."""
+def _joint_peaks_py(w: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`joint_peaks` in numpy: the reference of the kernel's, and its fallback."""
     t1, t3 = times[:, 0:1], times[:, 2:3]
     h1, h3 = np.abs(w[1] - w[0]), np.abs(w[3] - w[2])
     _, c2, _ = coefficients(w, times)
@@ -162,8 +197,8 @@ def joint_peaks(w: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return vmax, amax
 
 
-def tcp_peak(model: ArmModel, w: np.ndarray, times: np.ndarray, samples: int = TCP_SAMPLES) -> np.ndarray:
-    """Max TCP speed over `samples` points per segment (ends included), (P,)."""
+def _tcp_peak_py(model: ArmModel, w: np.ndarray, times: np.ndarray, samples: int = TCP_SAMPLES) -> np.ndarray:
+    """`tcp_peak` in numpy: the reference of the kernel's, and its fallback."""
     p = times.shape[0]
     c1, c2, c3 = coefficients(w, times)
     u = np.linspace(0.0, 1.0, samples)
@@ -183,12 +218,91 @@ def tcp_peak(model: ArmModel, w: np.ndarray, times: np.ndarray, samples: int = T
     return speed.max(axis=1)
 
 
-def joint_scale(w: np.ndarray, times: np.ndarray, limits: Limits) -> np.ndarray:
-    """Smallest λ (P,) with every joint's |qd| ≤ v_max and |qdd| ≤ a_max after times·λ."""
-    vmax, amax = joint_peaks(w, times)
+def _joint_scale_py(w: np.ndarray, times: np.ndarray, limits: Limits) -> np.ndarray:
+    """`joint_scale` in numpy: the reference of the kernel's, and its fallback."""
+    vmax, amax = _joint_peaks_py(w, times)
     lv = np.max(vmax / limits.velocity, axis=1)
     la = np.sqrt(np.max(amax / limits.acceleration, axis=1))
     return np.maximum(lv, la)
+
+
+# --- the kernel's entries: the same functions, the inputs packed for _plan353c --------------------------
+
+def _move(w: np.ndarray, limits: Limits | None) -> np.ndarray:
+    """The kernel's view of a move: waypoints (4×6), velocity and acceleration limits, TCP speed limit."""
+    if limits is None:  # the peaks need no limits
+        return np.concatenate([w.ravel(), np.ones(13)])
+    return np.concatenate([w.ravel(), np.asarray(limits.velocity, dtype=float).ravel(),
+                           np.asarray(limits.acceleration, dtype=float).ravel(), [float(limits.tcp_speed)]])
+
+
+_last_chain: tuple[ArmModel, int, np.ndarray] | None = None
+
+
+def _chain(model: ArmModel, samples: int) -> np.ndarray:
+    """The kernel's view of the arm (the constants of tool_velocity_batch) and the sample points, kept for
+    the model of the previous call."""
+    global _last_chain
+    if _last_chain is not None and _last_chain[0] is model and _last_chain[1] == samples:
+        return _last_chain[2]
+    ca = [float(np.cos(model.alpha[i])) for i in range(6)]
+    sa = [float(np.sin(model.alpha[i])) for i in range(6)]
+    head = [*ca, *sa, *(float(v) for v in model.a), *(float(v) for v in model.d),
+            *(float(v) for v in model.offset), *(float(v) for v in model.T_flange_tool[:3, 3]), float(samples)]
+    chain = np.concatenate([head, np.linspace(0.0, 1.0, samples)])
+    _last_chain = (model, samples, chain)
+    return chain
+
+
+def _kernel_inputs(w: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """w and times as the kernel reads them (float64, C order), or None where their shapes are not
+    (4, 6) and (P, 3): such inputs go to the reference, which behaves with them as it always did."""
+    w, times = np.asarray(w), np.asarray(times)
+    if w.shape != (4, 6) or times.ndim != 2 or times.shape[1] != 3:
+        return None
+    return np.ascontiguousarray(w, dtype=float), np.ascontiguousarray(times, dtype=float)
+
+
+def joint_peaks(w: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact max |qd| and |qdd| per joint over the whole trajectory, (P, 6) each."""
+    inputs = None if _plan353c is None else _kernel_inputs(w, times)
+    if inputs is None:
+        return _joint_peaks_py(w, times)
+    w, times = inputs
+    vmax, amax = np.empty((times.shape[0], 6)), np.empty((times.shape[0], 6))
+    _plan353c.peaks(_move(w, None), times, vmax, amax)
+    return vmax, amax
+
+
+def joint_scale(w: np.ndarray, times: np.ndarray, limits: Limits) -> np.ndarray:
+    """Smallest λ (P,) with every joint's |qd| ≤ v_max and |qdd| ≤ a_max after times·λ."""
+    inputs = None if _plan353c is None else _kernel_inputs(w, times)
+    if inputs is None:
+        return _joint_scale_py(w, times, limits)
+    w, times = inputs
+    out = np.empty(times.shape[0])
+    _plan353c.joint_scale(_move(w, limits), times, out)
+    return out
+
+
+def tcp_peak(model: ArmModel, w: np.ndarray, times: np.ndarray, samples: int = TCP_SAMPLES) -> np.ndarray:
+    """Max TCP speed over `samples` points per segment (ends included), (P,)."""
+    inputs = None if _plan353c is None or samples < 1 else _kernel_inputs(w, times)
+    if inputs is None:
+        return _tcp_peak_py(model, w, times, samples)
+    w, times = inputs
+    out = np.empty(times.shape[0])
+    _plan353c.tcp_peak(_move(w, None), _chain(model, samples), times, out)
+    return out
+
+
+def pack(model: ArmModel, w: np.ndarray, limits: Limits, samples: int = TCP_SAMPLES
+         ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The kernel's inputs for one move, (move, chain), for the swarm to pack once (pso.swarm); None where
+    the kernel is not built or cannot take them (no TCP samples, waypoints not 4×6)."""
+    if _plan353c is None or samples < 1 or np.shape(w) != (4, 6):
+        return None
+    return _move(np.asarray(w, dtype=float), limits), _chain(model, samples)
 
 
 def feasible_scale(model: ArmModel, w: np.ndarray, times: np.ndarray, limits: Limits,
@@ -212,14 +326,24 @@ def make_feasible(model: ArmModel, w: np.ndarray, times: np.ndarray, limits: Lim
     return stretch_for_tcp(model, w, times[0] * joint_scale(w, times, limits)[0], limits, rate)
 
 
+def _grid_tcp_peak(model: ArmModel, w: np.ndarray, times: np.ndarray, traj: JointTrajectory, limits: Limits,
+                   rate: float) -> float:
+    """Max TCP speed of traj (the 3-5-3 of `times`) where traj.grid(rate) samples it: the kernel's where it
+    is built and the grid is of a sane size, else numpy's."""
+    if _plan353c is not None and np.shape(w) == (4, 6) and np.size(times) == 3 and 0 < traj.duration * rate < 1e8:
+        return _plan353c.grid_tcp_peak(_move(np.asarray(w, dtype=float), limits), _chain(model, TCP_SAMPLES),
+                                       np.ascontiguousarray(times, dtype=float).reshape(1, 3), float(rate))
+    _, q, qd, _ = traj.grid(rate)
+    return float(np.linalg.norm(tool_velocity_batch(model, q, qd), axis=1).max())
+
+
 def stretch_for_tcp(model: ArmModel, w: np.ndarray, times: np.ndarray, limits: Limits,
                     rate: float = 1000.0) -> tuple[np.ndarray, JointTrajectory]:
     """Stretch (never shrink) a time triple until the TCP speed sampled at `rate` Hz is within its limit."""
     times = np.asarray(times, dtype=float)
     for _ in range(20):
         traj = trajectory(w, times)
-        _, q, qd, _ = traj.grid(rate)
-        tcp = float(np.linalg.norm(tool_velocity_batch(model, q, qd), axis=1).max())
+        tcp = _grid_tcp_peak(model, w, times, traj, limits, rate)
         if tcp <= limits.tcp_speed:
             return times, traj
         # Speeds scale with 1/λ; the margin covers the samples moving when the times stretch.

@@ -14,12 +14,15 @@ The improved and printed swarms use the inertia of eq. 13, ω = ω_max − k·(�
 
 The swarm evaluates the cheap analytic joint scale of every particle, and the sampled TCP speed only for
 particles whose joint-only fitness (a lower bound) could beat their personal best: exact, and much less
-work once the swarm has gathered.
+work once the swarm has gathered. Where the C kernel of poly353 is built, each iteration (the update,
+that fitness, the personal and global bests) is one call of it; the numpy loop in `swarm`, with
+`_fitness_py`, is its reference and the fallback.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,18 +72,50 @@ def factors(schedule: str, k: int, n: int, s: SwarmSettings) -> tuple[float, flo
     return w, c1, c2
 
 
-def _fitness(model: ArmModel, w: np.ndarray, x: np.ndarray, limits: Limits, bound: np.ndarray
-             ) -> tuple[np.ndarray, int]:
-    """λ·Σt for particles x (P, 3); particles whose joint-only value is not below `bound` get that value
-    (a lower bound, enough to know they do not improve)."""
+def _fitness_py(model: ArmModel, w: np.ndarray, x: np.ndarray, limits: Limits, bound: np.ndarray
+                ) -> tuple[np.ndarray, int]:
+    """λ·Σt for particles x (P, 3), and how many needed their TCP speed; particles whose joint-only value
+    is not below `bound` get that value (a lower bound, enough to know they do not improve). The numpy
+    reference of the kernel's fitness, which may stop earlier: where a value is not below the bound, any
+    lower bound not below it does."""
     total = x.sum(axis=1)
-    lam = poly353.joint_scale(w, x, limits)
+    lam = poly353._joint_scale_py(w, x, limits)
     fit = lam * total
     need = fit < bound
     if need.any():
-        tcp = poly353.tcp_peak(model, w, x[need]) / limits.tcp_speed
+        tcp = poly353._tcp_peak_py(model, w, x[need]) / limits.tcp_speed
         fit[need] = np.maximum(lam[need], tcp) * total[need]
     return fit, int(need.sum())
+
+
+def _fitness_of(model: ArmModel, w: np.ndarray, limits: Limits
+                ) -> Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int]]:
+    """`_fitness_py` of one move as f(x, bound) → (fit, n): in the C kernel where it is built, its inputs
+    packed once. The kernel's may stop earlier: where a value is not below the bound, it gives a lower
+    bound of it that is not below the bound either; values below it, and n, are the reference's."""
+    packed = poly353.pack(model, w, limits)
+    if packed is None:
+        return lambda x, bound: _fitness_py(model, w, x, limits, bound)
+    move, chain = packed
+    kernel = poly353._plan353c.fitness
+
+    def fitness(x: np.ndarray, bound: np.ndarray) -> tuple[np.ndarray, int]:
+        x = np.ascontiguousarray(x, dtype=float)
+        out = np.empty(x.shape[0])
+        return out, kernel(move, chain, x, np.ascontiguousarray(bound, dtype=float), out)
+
+    return fitness
+
+
+def _step_of(model: ArmModel, w: np.ndarray, limits: Limits) -> Callable[..., tuple[int, int]] | None:
+    """One iteration of `swarm`'s loop in the C kernel for one move, in place:
+    step(x, v, pbest, pfit, r, omega, c1, c2, vmax, lo, hi, g) → (g, n). None where it is not built."""
+    packed = poly353.pack(model, w, limits)
+    if packed is None:
+        return None
+    move, chain = packed
+    kernel = poly353._plan353c.step
+    return lambda *state: kernel(move, chain, *state)
 
 
 def swarm(model: ArmModel, waypoints: np.ndarray, schedule: str = "improved",
@@ -97,20 +132,25 @@ def swarm(model: ArmModel, waypoints: np.ndarray, schedule: str = "improved",
     x = rng.uniform(lo, hi, (s.particles, 3))
     v = rng.uniform(-vmax, vmax, (s.particles, 3))
     pbest = x.copy()
-    pfit, evals = _fitness(model, w, x, limits, np.full(s.particles, np.inf))
+    fitness, step = _fitness_of(model, w, limits), _step_of(model, w, limits)
+    pfit, evals = fitness(x, np.full(s.particles, np.inf))
     g = int(np.argmin(pfit))
     history = np.empty(s.iterations)
     for k in range(1, s.iterations + 1):
         omega, c1, c2 = factors(schedule, k, s.iterations, s)
-        r1, r2 = rng.random((2, s.particles, 3))
-        v = omega * v + c1 * r1 * (pbest - x) + c2 * r2 * (pbest[g] - x)
-        np.clip(v, -vmax, vmax, out=v)
-        x = np.clip(x + v, lo, hi)
-        fit, n = _fitness(model, w, x, limits, pfit)
+        r = rng.random((2, s.particles, 3))
+        if step is not None:  # the same, in C (in place)
+            g, n = step(x, v, pbest, pfit, r, omega, c1, c2, vmax, lo, hi, g)
+        else:
+            r1, r2 = r
+            v = omega * v + c1 * r1 * (pbest - x) + c2 * r2 * (pbest[g] - x)
+            np.clip(v, -vmax, vmax, out=v)
+            x = np.clip(x + v, lo, hi)
+            fit, n = fitness(x, pfit)
+            better = fit < pfit
+            pbest[better], pfit[better] = x[better], fit[better]
+            g = int(np.argmin(pfit))
         evals += n
-        better = fit < pfit
-        pbest[better], pfit[better] = x[better], fit[better]
-        g = int(np.argmin(pfit))
         history[k - 1] = pfit[g]
     times, traj = poly353.make_feasible(model, w, pbest[g], limits)
     return SwarmResult(times=times, duration=traj.duration, history=history, evaluations=evals)
