@@ -14,6 +14,8 @@ import numpy as np
 
 from app import config, transforms
 
+DEFAULT_WEIGHTS = __import__("pathlib").Path(__file__).resolve().parents[1] / "models" / "weights" / "detector.pt"
+
 
 class UsageError(Exception):
     """Bad input from the command line: one line on stderr, exit code 2."""
@@ -188,10 +190,34 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    from app import demo
+def open_detector(weights: str | None):
+    from app.perception.detector import Detector
+    from models.weights import WeightsError
 
-    return demo.run(_load_config(args.config))
+    path = weights or str(DEFAULT_WEIGHTS)
+    try:
+        return Detector.open(path)
+    except (WeightsError, OSError, ValueError) as e:
+        raise UsageError(f"detector: {str(e).splitlines()[0]}") from None
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from app.cell import report
+    from app.sim import cell as sim_cell
+
+    cfg = _load_config(args.config)
+    if args.cuttings < 1:
+        raise UsageError("app run: --cuttings must be at least 1")
+    detector = open_detector(args.weights)
+    sc = sim_cell.SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered)
+    rep = sim_cell.run(cfg, detector, sc, Path(args.workdir))
+    print(report.table(rep, "disordered" if args.disordered else "ordered"))
+    if args.report:
+        with open(args.report, "w", encoding="utf-8") as f:
+            json.dump(rep, f, indent=1)
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -241,7 +267,14 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--disordered", action="store_true", help="cuttings at any yaw, touching or overlapping")
     s.set_defaults(func=cmd_sim)
 
-    s = sub.add_parser("run", help="run the cell")
+    s = sub.add_parser("run", help="run the cell (the simulated cell where no hardware is configured)")
+    s.add_argument("--sim", action="store_true", help="the simulated cell (the default without hardware)")
+    s.add_argument("--cuttings", type=int, default=32)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--disordered", action="store_true", help="cuttings at any yaw, touching or overlapping")
+    s.add_argument("--report", metavar="FILE.json")
+    s.add_argument("--weights", help=f"detector weights (default {DEFAULT_WEIGHTS})")
+    s.add_argument("--workdir", default="out/sim", help="tray book and other state of the simulated cell")
     s.set_defaults(func=cmd_run)
     return p
 

@@ -7,7 +7,7 @@ prediction of any track to a future time (where the cutting will be when the gri
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -20,8 +20,8 @@ from app.perception.localize import CuttingObservation
 class TrackerConfig:
     belt_direction: tuple[float, float] = (1.0, 0.0)
     belt_speed_prior: float = 0.02  # m/s, the configured belt speed
-    accel_sigma: float = 0.02  # m/s², the belt's speed changes (white acceleration)
-    cross_sigma: float = 0.002  # m/s², drift across the belt
+    accel_sigma: float = 0.0001  # m/s²: a motor-driven belt runs at a steady speed (white acceleration)
+    cross_sigma: float = 0.0001  # m/s²: cuttings hardly drift across the belt
     gate_sigmas: float = 4.0
     gate_floor: float = 0.006  # m: never gate tighter than this
     confirm_hits: int = 3
@@ -45,6 +45,7 @@ class TrackState:
     misses: int
     confirmed: bool
     z: float
+    stem_length: float  # petiole → cut end (m), from the paired stem-end detections; NaN until seen
 
     @property
     def position_sigma(self) -> float:
@@ -63,7 +64,8 @@ class _Track:
     hits: int = 1
     misses: int = 0
     confirmed: bool = False
-    history: list = field(default_factory=list)
+    stem_length: float = math.nan
+    stem_n: int = 0
 
 
 def _wrap(a: float) -> float:
@@ -150,6 +152,10 @@ class Tracker:
         t.misses = 0
         t.confirmed = t.confirmed or t.hits >= self.cfg.confirm_hits
         t.z = 0.8 * t.z + 0.2 * float(o.petiole.xyz[2])
+        if o.stem_end is not None:  # running mean: the stem does not change length on the belt
+            t.stem_n += 1
+            length = float(np.linalg.norm(o.stem_end.xyz[:2] - o.petiole.xyz[:2]))
+            t.stem_length = length if t.stem_n == 1 else t.stem_length + (length - t.stem_length) / t.stem_n
         if math.isfinite(o.yaw):
             if not math.isfinite(t.yaw):
                 t.yaw, t.yaw_sigma = o.yaw, o.yaw_sigma
@@ -160,7 +166,7 @@ class Tracker:
 
     def _state(self, t: _Track, kf_x: np.ndarray, cov: np.ndarray, stamp: float) -> TrackState:
         return TrackState(t.ident, stamp, kf_x[:2].copy(), kf_x[2:].copy(), t.yaw, t.yaw_sigma, cov.copy(),
-                          t.hits, t.misses, t.confirmed, t.z)
+                          t.hits, t.misses, t.confirmed, t.z, t.stem_length)
 
     def tracks(self) -> list[TrackState]:
         return [self._state(t, t.kf.x, t.kf.P, t.stamp) for t in self._tracks]

@@ -1,0 +1,29 @@
+"""python -m app bench cell: the standard 32-cutting tray on the simulated cell; the report as one JSON object."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+from app import config
+
+
+def main(argv: list[str], config_path: str | None = None) -> int:
+    p = argparse.ArgumentParser(prog="app bench cell")
+    p.add_argument("--cuttings", type=int, default=32)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--disordered", action="store_true")
+    p.add_argument("--weights", default=None)
+    args = p.parse_args(argv)
+    from app.cli import open_detector
+    from app.sim import cell
+
+    cfg = config.load(config_path)
+    det = open_detector(args.weights)
+    with tempfile.TemporaryDirectory() as tmp:
+        rep = cell.run(cfg, det, cell.SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered),
+                       Path(tmp), progress=False)
+    print(json.dumps(rep))
+    return 0

@@ -1,0 +1,118 @@
+"""python -m app bench localize: renderer → shipped detector → localiser → tracker against ground truth.
+
+A belt at the given speed carries cuttings (ordered or disordered) through the camera's view; frames at
+10 Hz. Keys: mean_abs_dx_mm, mean_abs_dy_mm, mean_abs_dz_mm (detections paired with the true petiole
+within 10 mm), yaw_err_deg_median, id_switches (a cutting's confirmed track identity changing),
+false_tracks (confirmed tracks that never follow a cutting), missed_cuttings (cuttings seen in ≥ 10 frames
+whose track was never confirmed), prediction_err_mm_at_1s (every confirmed track predicted one second
+ahead against the truth then), frame_ms (median per frame of localiser + tracker, after the detector).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from app import calibration, config
+from app.perception.localize import Localizer, LocalizerConfig
+from app.perception.tracker import Tracker, TrackerConfig
+from app.sim import render
+from app.sim.world import World, WorldConfig
+
+
+def main(argv: list[str], config_path: str | None = None) -> int:
+    p = argparse.ArgumentParser(prog="app bench localize")
+    p.add_argument("--frames", type=int, default=500)
+    p.add_argument("--belt-speed", type=float, default=None, help="m/s (default: the configured speed)")
+    p.add_argument("--disordered", action="store_true")
+    p.add_argument("--weights", default=None)
+    p.add_argument("--seed", type=int, default=1)
+    args = p.parse_args(argv)
+    from app.cli import open_detector
+
+    cfg = config.load(config_path)
+    speed = cfg.belt.speed if args.belt_speed is None else args.belt_speed
+    det = open_detector(args.weights)
+    cam = calibration.load_camera()
+    T = calibration.load_handeye().T_base_camera
+    rate = 10.0
+    world = World(cfg, WorldConfig(belt_speed=speed, disordered=args.disordered, feed_x=-0.40,
+                                   feed_interval=max(0.035 / max(speed, 1e-3), 0.5)), np.random.default_rng(args.seed))
+    world.feed(10_000)
+    # Start with the view already full: run the belt forward before the first frame.
+    warm = 0.75 / max(speed, 1e-3) if speed > 0 else 0.0
+    world.advance(warm)
+    rend = render.Renderer(cam, T, cfg.belt.height, seed=args.seed)
+    loc = Localizer(cam, T, LocalizerConfig(cfg.belt.height))
+    tracker = Tracker(TrackerConfig(belt_speed_prior=speed))
+    rng = np.random.default_rng(args.seed + 1)
+    errs, yaw_errs, chain_ms, pred_err = [], [], [], []
+    seen = defaultdict(int)
+    assigned: dict[int, int] = {}
+    switches = 0
+    track_hits: dict[int, int] = defaultdict(int)
+    confirmed_tracks: set[int] = set()
+    cutting_confirmed: set[int] = set()
+    pending_pred: list[tuple[float, int, np.ndarray]] = []
+    for k in range(args.frames):
+        t = warm + k / rate
+        world.advance(t)
+        frame, truths = rend.render(world.truth(), rng, stamp=t, belt_offset=speed * t)
+        truth_xy = {tr.ident: np.array(tr.petiole_xyz) for tr in truths}
+        dets = det.detect(frame.rgb)
+        t0 = time.perf_counter()
+        obs = loc.observe(dets, frame.depth, t)
+        tracks = tracker.update(obs, t)
+        chain_ms.append((time.perf_counter() - t0) * 1e3)
+        for tr in truths:
+            seen[tr.ident] += 1
+        for o in obs:
+            if not truths:
+                break
+            d = {i: np.linalg.norm(o.petiole.xyz[:2] - xy[:2]) for i, xy in truth_xy.items()}
+            i = min(d, key=d.get)
+            if d[i] < 0.010:
+                errs.append(np.abs(o.petiole.xyz - truth_xy[i]))
+                if math.isfinite(o.yaw):
+                    tr_yaw = next(x.yaw for x in truths if x.ident == i)
+                    yaw_errs.append(abs(math.degrees(math.atan2(math.sin(o.yaw - tr_yaw), math.cos(o.yaw - tr_yaw)))))
+        for s in tracks:
+            if not s.confirmed or s.misses:
+                continue
+            confirmed_tracks.add(s.ident)
+            d = {i: np.linalg.norm(s.xy - xy[:2]) for i, xy in truth_xy.items()}
+            if d:
+                i = min(d, key=d.get)
+                if d[i] < 0.010:
+                    track_hits[s.ident] += 1
+                    cutting_confirmed.add(i)
+                    if i in assigned and assigned[i] != s.ident:
+                        switches += 1
+                    assigned[i] = s.ident
+                    pending_pred.append((round(t + 1.0, 6), i, tracker.predict(s.ident, t + 1.0).xy))
+        for _, i, xy in [x for x in pending_pred if x[0] == round(t, 6)]:
+            if i in truth_xy:
+                pred_err.append(float(np.linalg.norm(xy - truth_xy[i][:2])))
+        pending_pred = [x for x in pending_pred if x[0] > round(t, 6)]
+    errs = np.array(errs).reshape(-1, 3)
+    out = {
+        "mean_abs_dx_mm": 1000 * float(errs[:, 0].mean()) if len(errs) else None,
+        "mean_abs_dy_mm": 1000 * float(errs[:, 1].mean()) if len(errs) else None,
+        "mean_abs_dz_mm": 1000 * float(errs[:, 2].mean()) if len(errs) else None,
+        "yaw_err_deg_median": statistics.median(yaw_errs) if yaw_errs else None,
+        "id_switches": switches,
+        "false_tracks": len([i for i in confirmed_tracks if track_hits[i] == 0]),
+        "missed_cuttings": len([i for i, n in seen.items() if n >= 10 and i not in cutting_confirmed]),
+        "prediction_err_mm_at_1s": 1000 * statistics.mean(pred_err) if pred_err else None,
+        "frame_ms": statistics.median(chain_ms),
+        "frames": args.frames, "cuttings_seen": len(seen), "belt_speed": speed, "disordered": args.disordered,
+        "detections_paired": int(len(errs)),
+    }
+    print(json.dumps(out))
+    return 0

@@ -1,0 +1,352 @@
+"""The sticking cycle: a state machine over tracks, tray book, planner and the arm.
+
+States: idle → homing → running ⇄ paused, stopping → idle, and fault (from anywhere; `reset` clears it).
+Commands: start, pause, resume, stop, reset, tray_replaced. The cell is stepped (`step(now)`) by whoever
+owns time: a thread in the real cell, the simulator's scheduler in the twin, so both run the same code.
+
+Running, per cutting: approach (a 3-5-3 from where the last insertion ended, through a retract point and a
+point above the target, down to the grasp pose where the cutting will be when the gripper arrives), close
+the gripper, transfer (through a lift point and a point above the tray cell, down to the insertion pose at
+the stem length this cutting was seen to have), push, release — and straight on to the next cutting. There
+is no return to zero: the next target and its approach are computed while the current cutting is carried
+to the tray, so the arm never waits for planning.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import asdict, dataclass, field, replace
+from typing import Protocol
+
+import numpy as np
+
+from app import layout
+from app.cell.traybook import TrayBook, TrayFull
+from app.config import CellConfig
+from app.kinematics import ik
+from app.kinematics.fk import fk
+from app.kinematics.model import ArmModel
+from app.perception.tracker import TrackState
+from app.planning import planner
+from app.planning.trajectory import JointTrajectory
+
+log = logging.getLogger("cell")
+
+IDLE, HOMING, RUNNING, PAUSED, STOPPING, FAULT = "idle", "homing", "running", "paused", "stopping", "fault"
+
+
+class Arm(Protocol):
+    """What the cycle needs of the control loop (the only writer to the bus)."""
+
+    def play(self, traj: JointTrajectory) -> None:
+        """Start streaming `traj` now; it must start where the arm stands."""
+
+    def busy(self) -> bool:
+        """A trajectory is still playing."""
+
+    def joints(self) -> np.ndarray:
+        """Measured joint positions (rad)."""
+
+    def set_valve(self, name: str, on: bool) -> None:
+        """'gripper' (on = closed), 'push' (on = extended), 'belt' (on = running)."""
+
+    def gripper_closed_empty(self) -> bool | None:
+        """The jaws' closed-on-nothing switch, where fitted (None where not)."""
+
+    def fault(self) -> str | None:
+        """The latched fault's cause, or None."""
+
+
+class Tracks(Protocol):
+    def tracks(self) -> list[TrackState]: ...
+
+    def predict(self, ident: int, stamp: float) -> TrackState: ...
+
+
+@dataclass(frozen=True)
+class CycleConfig:
+    lift: float = 0.05  # m above the belt after the grasp, and above the target before it
+    approach: float = 0.05  # m above the insertion pose (along the stem)
+    retract: float = 0.05
+    close_s: float = 0.10  # pneumatic actuation times
+    open_s: float = 0.08
+    push_s: float = 0.15
+    method: str = "pso"
+    max_sigma: float = 0.002  # m: a target whose predicted position is less certain is refused
+    plan_compute_s: float = 0.05  # on the target device: the approach must be ready when the push ends
+    intercept_iterations: int = 3
+
+
+@dataclass
+class CuttingRecord:
+    track: int
+    cell: int | None
+    t_start: float
+    t_grasp: float = math.nan
+    t_insert: float = math.nan
+    t_end: float = math.nan
+    target_xyz: list[float] = field(default_factory=list)
+    grasp_tool_xyz: list[float] = field(default_factory=list)
+    insert_tool_xyz: list[float] = field(default_factory=list)
+    stem_length: float = math.nan
+    outcome: str = ""
+    plan_s: list[float] = field(default_factory=list)
+    lower_bound_s: float = math.nan
+
+
+def rest_to_rest_time(a: np.ndarray, b: np.ndarray, vmax: np.ndarray, amax: np.ndarray) -> float:
+    """Time-optimal rest-to-rest time between joint vectors under velocity and acceleration limits: per
+    joint a trapezoid (or a triangle when the move is short), the slowest joint sets it. A true lower bound
+    for any trajectory between the two."""
+    d = np.abs(np.asarray(b) - np.asarray(a))
+    tri = d < vmax**2 / amax
+    t = np.where(tri, 2 * np.sqrt(d / amax), d / vmax + vmax / amax)
+    return float(t.max())
+
+
+class Cycle:
+    def __init__(self, cfg: CellConfig, model: ArmModel, arm: Arm, tracks: Tracks, book: TrayBook,
+                 cc: CycleConfig | None = None, on_record=None) -> None:
+        self.cfg, self.model, self.arm, self.tracker, self.book = cfg, model, arm, tracks, book
+        self.cc = cc or CycleConfig()
+        self.state = IDLE
+        self.phase = "none"
+        self.records: list[CuttingRecord] = []
+        self.on_record = on_record or (lambda rec: None)
+        self._cells = layout.tray_cells(cfg)
+        self._deadline = 0.0
+        self._next: tuple | None = None  # (track, traj, grasp pose, q_grasp, plan_s, stem_length)
+        self._cur: CuttingRecord | None = None
+        self._cur_cell: int | None = None
+        self._q_grasp = None
+        self._q_insert = None
+        self._taken: set[int] = set()
+        self._retry_at = 0.0
+        self._cur_lb_from: np.ndarray | None = None
+        self.waiting = ""
+
+    # Operator commands.
+    def start(self, now: float) -> None:
+        if self.state == IDLE:
+            self.state, self.phase = HOMING, "homing"
+            self._go(self._plan_to(self.arm.joints(), self.model.home), now)
+            self.arm.set_valve("belt", True)
+            log.info("start: homing")
+
+    def pause(self) -> None:
+        if self.state == RUNNING:
+            self.state = PAUSED
+            log.info("paused")
+
+    def resume(self) -> None:
+        if self.state == PAUSED:
+            self.state = RUNNING
+            log.info("resumed")
+
+    def stop(self) -> None:
+        if self.state in (RUNNING, PAUSED, HOMING):
+            self.state = STOPPING
+            log.info("stopping after the current cutting")
+
+    def reset(self) -> None:
+        if self.state == FAULT and self.arm.fault() is None:
+            self.state, self.phase, self._next = IDLE, "none", None
+            log.info("reset")
+
+    def tray_replaced(self) -> None:
+        self.book.replace_tray()
+        log.info("tray replaced: tray %d", self.book.tray_id)
+
+    # Planning.
+    def _plan(self, waypoints: np.ndarray) -> tuple[JointTrajectory, float]:
+        p = planner.plan(self.model, waypoints, self.cc.method)
+        return p.trajectory, p.compute_s
+
+    def _plan_to(self, a: np.ndarray, b: np.ndarray) -> JointTrajectory:
+        w = np.array([a, a + (b - a) / 3, a + 2 * (b - a) / 3, b])
+        return self._plan(w)[0]
+
+    def _q(self, pose: np.ndarray, near: np.ndarray) -> np.ndarray:
+        return ik.ik(self.model, pose, current=near)
+
+    def _choose(self, now: float, q_from: np.ndarray, t_leave: float) -> tuple | None:
+        """The next target and its approach trajectory, leaving q_from at t_leave: the first confirmed,
+        certain, reachable track whose intercept lies in the pick zone."""
+        bx, by, bh = self.cfg.belt.pick_x, self.cfg.belt.pick_y, self.cfg.belt.height
+        cands = [t for t in self.tracker.tracks()
+                 if t.confirmed and t.ident not in self._taken and math.isfinite(t.yaw)]
+        # Most downstream first: it leaves the zone first.
+        cands.sort(key=lambda t: -float(t.xy @ np.array([1.0, 0.0])))
+        c = self.cc
+        up = np.array([0.0, 0.0, c.lift])
+        for t in cands:
+            # Cheap checks before any planning: in the zone and certain enough a typical approach later.
+            guess = self.tracker.predict(t.ident, t_leave + 1.2)
+            if guess.position_sigma > c.max_sigma or not (bx[0] <= guess.xy[0] <= bx[1]):
+                log.debug("track %d not yet: %.1f mm, x %.3f", t.ident, 1000 * guess.position_sigma, guess.xy[0])
+                continue
+            try:
+                pose_from = fk(self.model, q_from)
+                retract = pose_from.copy()
+                retract[:3, 3] = pose_from[:3, 3] - pose_from[:3, 1] * c.retract  # back up along the stem
+                q_r = self._q(retract, q_from)
+                arrive = t_leave + 1.5
+                total_plan = 0.0
+                for _ in range(c.intercept_iterations):
+                    pred = self.tracker.predict(t.ident, arrive)
+                    if pred.position_sigma > c.max_sigma:
+                        raise ValueError(f"uncertain: {1000 * pred.position_sigma:.1f} mm at +{arrive - now:.2f} s")
+                    if not (bx[0] <= pred.xy[0] <= bx[1] and by[0] <= pred.xy[1] <= by[1]):
+                        raise ValueError("outside the pick zone")
+                    xyz = np.array([pred.xy[0], pred.xy[1], bh + (pred.z - bh)])
+                    grasp = layout.grasp_pose(pred.yaw, xyz)
+                    above = layout.grasp_pose(pred.yaw, xyz + up)
+                    q_above = self._q(above, q_r)
+                    q_g = self._q(grasp, q_above)
+                    traj, ps = self._plan(np.array([q_from, q_r, q_above, q_g]))
+                    total_plan += ps
+                    arrive = t_leave + traj.duration
+                length = t.stem_length if math.isfinite(t.stem_length) else self.cfg.insertion.grip_to_stem_end
+                return (t, traj, grasp, q_g, total_plan, length, xyz)
+            except (ValueError, ik.Unreachable, ik.OutOfLimits) as e:
+                log.debug("track %d refused: %s", t.ident, e)
+                continue
+        return None
+
+    def _go(self, traj: JointTrajectory, now: float) -> None:
+        self.arm.play(traj)
+        self._deadline = now + traj.duration
+
+    # The state machine.
+    def step(self, now: float) -> None:
+        cause = self.arm.fault()
+        if cause and self.state != FAULT:
+            self.state = FAULT
+            log.error("fault: %s", cause)
+            if self._cur_cell is not None and self.phase in ("approach", "closing"):
+                self.book.release(self._cur_cell)  # nothing went into the tray yet
+            return
+        if self.state in (IDLE, FAULT, PAUSED) and not (self.state == PAUSED and self.arm.busy()):
+            return
+        if self.arm.busy():
+            return
+        if self.state == HOMING:
+            self.state, self.phase = RUNNING, "wait"
+            self._q_insert = None
+            log.info("running")
+        if self.phase in ("wait", "released"):
+            if self.state == STOPPING:
+                self.state, self.phase = IDLE, "none"
+                self.arm.set_valve("belt", False)
+                log.info("stopped")
+                return
+            self._start_cutting(now)
+        elif self.phase == "approach":
+            self.arm.set_valve("gripper", True)
+            self.phase, self._deadline = "closing", now + self.cc.close_s
+        elif self.phase == "closing" and now >= self._deadline:
+            self._grasped(now)
+        elif self.phase == "transfer":
+            if self.arm.gripper_closed_empty():  # the jaws closed on nothing: the cutting fell on the way
+                self._cur.outcome = "dropped"
+                self.arm.set_valve("gripper", False)
+                self.book.release(self._cur.cell)
+                self._record(now)
+                self.phase = "released"
+                return
+            self.arm.set_valve("push", True)
+            self.phase, self._deadline = "pushing", now + self.cc.push_s
+        elif self.phase == "pushing" and now >= self._deadline:
+            self.arm.set_valve("gripper", False)
+            self.phase, self._deadline = "opening", now + self.cc.open_s
+        elif self.phase == "opening" and now >= self._deadline:
+            self.arm.set_valve("push", False)
+            self._finish(now)
+
+    def _start_cutting(self, now: float) -> None:
+        q_from = self.arm.joints()
+        if self.book.full:
+            self.waiting = "tray full: waiting for tray-replaced"
+            return
+        nxt = self._next
+        self._next = None
+        if nxt is None and now >= self._retry_at:
+            nxt = self._choose(now, q_from, now)
+            # Tracks change only with frames: look again a little later, not every control period.
+            self._retry_at = now + 0.1
+        if nxt is None:
+            self.waiting = "no target"
+            self.phase = "wait"
+            return
+        self.waiting = ""
+        t, traj, grasp, q_g, ps, length, xyz = nxt
+        try:
+            cell = self.book.reserve()
+        except TrayFull:
+            self.waiting = "tray full: waiting for tray-replaced"
+            return
+        self._taken.add(t.ident)
+        self._cur = CuttingRecord(track=t.ident, cell=cell, t_start=now, target_xyz=xyz.tolist(),
+                                  stem_length=length, plan_s=[ps])
+        self._cur_cell = cell
+        self._q_grasp = q_g
+        self._cur_lb_from = q_from
+        self._go(traj, now)
+        self.phase = "approach"
+
+    def _grasped(self, now: float) -> None:
+        rec = self._cur
+        rec.t_grasp = now
+        q = self.arm.joints()
+        rec.grasp_tool_xyz = fk(self.model, q)[:3, 3].tolist()
+        if self.arm.gripper_closed_empty():
+            rec.outcome = "missed"
+            self.arm.set_valve("gripper", False)
+            self.book.release(rec.cell)
+            self._record(now)
+            self.phase = "released"
+            return
+        c = self.cc
+        cell_xyz = self._cells[rec.cell]
+        lift_pose = fk(self.model, q)
+        lift_pose[:3, 3] += np.array([0.0, 0.0, c.lift])
+        ins = _insertion_pose(self.cfg, cell_xyz, rec.stem_length, 0.0)
+        above = _insertion_pose(self.cfg, cell_xyz, rec.stem_length, c.approach)
+        q_l = self._q(lift_pose, q)
+        q_a = self._q(above, q_l)
+        q_i = self._q(ins, q_a)
+        traj, ps = self._plan(np.array([q, q_l, q_a, q_i]))
+        rec.plan_s.append(ps)
+        rec.lower_bound_s = (rest_to_rest_time(self._cur_lb_from, q, self.model.max_velocity,
+                                               self.model.max_acceleration)
+                             + rest_to_rest_time(q, q_i, self.model.max_velocity, self.model.max_acceleration)
+                             + c.close_s + c.push_s + c.open_s)
+        self._go(traj, now)
+        self.phase = "transfer"
+        # While the cutting travels: the next target, planned from the insertion pose onwards.
+        self._next = self._choose(now, q_i, now + traj.duration + c.push_s + c.open_s)
+
+    def _finish(self, now: float) -> None:
+        rec = self._cur
+        rec.outcome = "planted"
+        rec.t_insert = now
+        rec.insert_tool_xyz = fk(self.model, self.arm.joints())[:3, 3].tolist()
+        rec.t_end = now
+        self._record(now)
+        self.phase = "released"
+
+    def _record(self, now: float) -> None:
+        rec = self._cur
+        self.records.append(rec)
+        if rec.outcome == "planted":
+            self.book.finish(rec.cell, True, asdict(rec))
+        self.on_record(rec)
+        self._cur, self._cur_cell = None, None
+
+
+def _insertion_pose(cfg: CellConfig, cell_xyz: np.ndarray, stem_length: float, lift: float) -> np.ndarray:
+    """The config's insertion pose with this cutting's own petiole → cut-end length."""
+    c = replace(cfg, insertion=replace(cfg.insertion, grip_to_stem_end=stem_length))
+    return layout.insertion_pose(c, cell_xyz, lift=lift)
+

@@ -1,0 +1,207 @@
+"""The simulated cell: the real cycle, detector, localiser, tracker, IK and planner against the twin's
+belt, camera, arm and valves, on simulated time (deterministic for a seed).
+
+Time advances in control periods. Frames are captured at the camera's rate and their detections reach the
+tracker after the configured perception latency of the target device, stamped with the capture time. The
+cell's calibration is an estimate: the twin's true camera pose differs from it by a realistic error.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from app import calibration, transforms
+from app.cell.cycle import RUNNING, CuttingRecord, Cycle, CycleConfig
+from app.cell.traybook import TrayBook
+from app.config import CellConfig
+from app.kinematics.fk import fk
+from app.kinematics.model import ArmModel
+from app.perception.localize import Localizer, LocalizerConfig
+from app.perception.tracker import Tracker, TrackerConfig
+from app.planning.trajectory import JointTrajectory
+from app.sim import render
+from app.sim.world import Held, World, WorldConfig
+
+log = logging.getLogger("sim")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    cuttings: int = 32
+    seed: int = 0
+    disordered: bool = False
+    period: float = 0.004
+    frame_rate: float = 5.0
+    perception_latency: float = 0.06  # s: TensorRT fp16 YOLOv5s on the Orin Nano, capture to tracks
+    calib_error_m: float = 0.0004  # 1-σ of the twin's camera position against the cell's calibration
+    calib_error_rad: float = 0.0005
+    time_limit: float = 600.0  # simulated seconds
+    drop_probability: float = 0.002  # a cutting slipping from closed jaws on the way to the tray
+
+
+class SimArm:
+    """The arm as the cycle sees it, on the twin: it follows the streamed trajectory; the valves act on
+    the world (jaws close on a cutting or on nothing, the push sticks what the jaws hold)."""
+
+    def __init__(self, model: ArmModel, world: World, q0: np.ndarray) -> None:
+        self.model, self.world = model, world
+        self.q = np.array(q0, dtype=float)
+        self.traj: JointTrajectory | None = None
+        self.t0 = 0.0
+        self.now = 0.0
+        self.held: Held | None = None
+        self.closed_empty = False
+        self.valves = {"gripper": False, "push": False, "belt": False}
+        self.results: list[dict] = []
+        self.dropped = 0
+        self._drop_at: float | None = None
+
+    def tick(self, now: float) -> None:
+        self.now = now
+        if self.held is not None and self._drop_at is not None and now >= self._drop_at:
+            log.info("the cutting fell from the gripper")
+            self.held, self.closed_empty, self._drop_at = None, True, None
+            self.dropped += 1
+        if self.traj is not None:
+            self.q = self.traj.sample(min(now - self.t0, self.traj.duration))[0]
+            if now - self.t0 >= self.traj.duration:
+                self.traj = None
+
+    def play(self, traj: JointTrajectory) -> None:
+        self.traj, self.t0 = traj, self.now
+
+    def busy(self) -> bool:
+        return self.traj is not None
+
+    def joints(self) -> np.ndarray:
+        return self.q.copy()
+
+    def set_valve(self, name: str, on: bool) -> None:
+        was = self.valves[name]
+        self.valves[name] = on
+        tool = fk(self.model, self.q)
+        if name == "gripper" and on and not was:
+            self.world.advance(self.now)
+            before = {p.ident: p.petiole(self.world.cfg.belt.height) for p in self.world.on_belt}
+            self.held = self.world.grasp(tool)
+            self.closed_empty = self.held is None
+            if self.held is not None:
+                self._grasp_err = (tool[:3, 3] - before[self.held.placed.ident]).tolist()
+                # A cutting slipping from the jaws does so on the way, half a second after the grasp.
+                self._drop_at = self.now + 0.5 if self.world.dropped() else None
+        elif name == "push" and on and not was and self.held is not None:
+            self.results.append({"ident": self.held.placed.ident, "grasp_error": self._grasp_err,
+                                 **self.world.insert(self.held, tool)})
+        elif name == "gripper" and not on and was:
+            self.held, self.closed_empty = None, False
+
+    def gripper_closed_empty(self) -> bool | None:
+        return self.closed_empty
+
+    def fault(self) -> str | None:
+        return None
+
+
+def _perturbed(T: np.ndarray, rng: np.random.Generator, pos: float, rot: float) -> np.ndarray:
+    d = transforms.make(rng.normal(0, pos, 3), rng.normal(0, rot, 3))
+    return T @ d
+
+
+def run(cfg: CellConfig, detector, sc: SimConfig, workdir: Path, progress: bool = True) -> dict:
+    """Run the twin until sc.cuttings cuttings were handled (stuck or missed); the report's figures."""
+    rng = np.random.default_rng(sc.seed)
+    model = ArmModel.from_config(cfg)
+    camera = calibration.load_camera()
+    T_cal = calibration.load_handeye().T_base_camera
+    T_true = _perturbed(T_cal, rng, sc.calib_error_m, sc.calib_error_rad)
+    wc = WorldConfig(belt_speed=cfg.belt.speed, disordered=sc.disordered, drop_probability=sc.drop_probability)
+    world = World(cfg, wc, np.random.default_rng(sc.seed + 1))
+    world.feed(sc.cuttings * 3)
+    rend = render.Renderer(camera, T_true, cfg.belt.height, seed=sc.seed)
+    loc = Localizer(camera, T_cal, LocalizerConfig(cfg.belt.height))
+    tracker = Tracker(TrackerConfig(belt_speed_prior=cfg.belt.speed))
+    arm = SimArm(model, world, model.home)
+    workdir.mkdir(parents=True, exist_ok=True)
+    book_path = workdir / "traybook.json"
+    if book_path.exists():
+        book_path.unlink()
+    book = TrayBook.open(book_path, cfg.tray.rows * cfg.tray.cols)
+    cycle = Cycle(cfg, model, arm, tracker, book, CycleConfig())
+    frame_rng = np.random.default_rng(sc.seed + 2)
+    t, next_frame, pending = 0.0, 0.0, []
+    cycle.start(0.0)
+    handled = lambda: len(cycle.records)  # noqa: E731
+    seq = 0
+    while handled() < sc.cuttings and t < sc.time_limit:
+        if t >= next_frame:
+            world.advance(t)
+            frame, _ = rend.render(world.truth(), frame_rng, stamp=t, seq=seq, belt_offset=cfg.belt.speed * t)
+            pending.append((t + sc.perception_latency, frame))
+            next_frame += 1.0 / sc.frame_rate
+            seq += 1
+        while pending and pending[0][0] <= t:
+            _, frame = pending.pop(0)
+            obs = loc.observe(detector.detect(frame.rgb), frame.depth, frame.stamp)
+            tracker.update(obs, frame.stamp)
+        arm.tick(t)
+        cycle.step(t)
+        if progress and cycle.state == RUNNING:
+            sys.stderr.write(f"\rt {t:6.1f} s  handled {handled()}/{sc.cuttings}  phase {cycle.phase:<9} "
+                             f"tracks {len(tracker.tracks())} {cycle.waiting:<12}")
+        t = round(t + sc.period, 9)
+    if progress:
+        sys.stderr.write("\n")
+    return report(cycle.records, arm.results, world, cfg, t)
+
+
+def report(records: list[CuttingRecord], results: list[dict], world: World, cfg: CellConfig, t_end: float) -> dict:
+    done = [r for r in records if r.outcome == "planted"]
+    n = len(records)
+    ends = [r.t_end for r in done]
+    cycles = np.diff([records[0].t_start, *ends]) if done else np.array([])
+    depth_ok = [stuck_r["depth_ok"] for stuck_r in results]
+    vert_ok = [stuck_r["vertical_ok"] for stuck_r in results]
+    damaged = [stuck_r["damaged"] for stuck_r in results]
+    grasp_err = np.array([[abs(a) for a in r["grasp_error"]] for r in results]) if results else np.zeros((0, 3))
+    lb = [r.lower_bound_s for r in done if math.isfinite(r.lower_bound_s)]
+    # Insertion error: where the cut end went against the nearest cell centre at the configured depth.
+    from app import layout
+
+    cells = layout.tray_cells(cfg)
+    ins_err = []
+    for r in results:
+        e = np.array(r["stem_end_xyz"])
+        c = cells[int(np.argmin(np.linalg.norm(cells[:, :2] - e[:2], axis=1)))]
+        ins_err.append(np.abs(e - (c - np.array([0.0, 0.0, cfg.insertion.depth]))))
+    ins_err = np.array(ins_err).reshape(-1, 3)
+    grasp_s = [r.t_grasp - r.t_start for r in done]
+    insert_s = [r.t_insert - r.t_grasp for r in done]
+    cycle_s = float(np.mean(cycles)) if len(cycles) else math.nan
+    out = {
+        "cycle_s": cycle_s,
+        "grasp_s": float(np.mean(grasp_s)) if grasp_s else math.nan,
+        "insert_s": float(np.mean(insert_s)) if insert_s else math.nan,
+        "other_s": cycle_s - (float(np.mean(grasp_s)) + float(np.mean(insert_s))) if grasp_s else math.nan,
+        "grasp_err_mm": {k: 1000 * float(grasp_err[:, i].mean()) if len(grasp_err) else math.nan
+                         for i, k in enumerate("xyz")},
+        "insert_err_mm": {k: 1000 * float(ins_err[:, i].mean()) if len(ins_err) else math.nan
+                          for i, k in enumerate("xyz")},
+        "depth_ok_pct": 100.0 * float(np.mean(depth_ok)) if depth_ok else math.nan,
+        "vertical_ok_pct": 100.0 * float(np.mean(vert_ok)) if vert_ok else math.nan,
+        # Missed: every cutting the cell went for and did not stick (jaws closed on nothing, or it fell).
+        "missed_pct": 100.0 * (n - len(done)) / n if n else math.nan,
+        "damage_pct": 100.0 * float(np.mean(damaged)) if damaged else math.nan,
+        "per_hour": 3600.0 / cycle_s if cycle_s and math.isfinite(cycle_s) else 0.0,
+        "lower_bound_s": float(np.mean(lb)) if lb else math.nan,
+        "planted": len(done),
+        "handled": n,
+        "sim_time_s": t_end,
+        "depths_mm": [1000 * r["depth_m"] for r in results],
+    }
+    return out

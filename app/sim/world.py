@@ -1,0 +1,142 @@
+"""The world on the belt, on simulated time: a feeder lays cuttings, the belt carries them, the gripper
+takes one or misses, the tray's medium takes it at some depth and angle. The world knows the truth; the
+cell sees only frames, feedback and inputs.
+
+Gripper (MHZ2-16): the jaws close on the stem if the petiole lies within the jaws' margin across the stem
+(opening 12.5 mm − stem 6.4 mm: about 3 mm a side) and within half the jaw length along it, with the jaws
+turned less than the tolerance to the stem; otherwise the cutting is missed. The grip force (30–36 N) crushes
+the stem where it exceeds the stem's shear limit load (Table 1: 60.4 N mean; a spread makes weak stems), and
+jaws that close on the roots (grasp too near the cut end) damage them.
+
+Insertion: the cut end goes where the tool puts it, plus the medium's give (coir : perlite, 1 mm) and the
+push's spread; depth is measured below the tray surface, inclination between the stem and the surface.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.config import CellConfig
+from app.sim import scenes
+from app.sim.cuttings import Placed
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    belt_speed: float = 0.02
+    feed_interval: float = 1.6  # s between cuttings laid on the belt
+    feed_x: float = -0.30  # where the feeder lays them (base x of the petiole)
+    belt_y: float = 0.32
+    disordered: bool = False
+    jaw_margin: float = 0.003  # m, each side of the stem
+    jaw_half_length: float = 0.008  # m, along the stem
+    jaw_yaw_tolerance: float = math.radians(20)
+    grip_force: tuple[float, float] = (30.0, 36.0)
+    shear_limit: tuple[float, float] = (60.4, 6.0)  # N, mean and spread of the stems' limit load
+    medium_sigma: float = 0.001  # m
+    incline_sigma: float = math.radians(1.5)
+    drop_probability: float = 0.002  # a cutting slipping from closed jaws during the transfer
+    end_x: float = 0.45  # cuttings past this fall off the belt's end
+
+
+@dataclass
+class Held:
+    placed: Placed
+    along: float  # where along the stem the jaws hold, from the petiole (m, + towards the tip)
+    across: float
+    damaged: bool
+
+
+@dataclass
+class World:
+    cfg: CellConfig
+    wc: WorldConfig
+    rng: np.random.Generator
+    t: float = 0.0
+    on_belt: list[Placed] = field(default_factory=list)
+    fed: int = 0
+    fell_off: int = 0
+    _next_feed: float = 0.0
+    _feed_left: int = 0
+
+    def feed(self, n: int) -> None:
+        """Ask the feeder for n more cuttings, one every feed_interval from now."""
+        self._feed_left += n
+        self._next_feed = max(self._next_feed, self.t)
+
+    def advance(self, t: float) -> None:
+        """Move the belt to time t, feeding as scheduled; cuttings past the belt's end fall off."""
+        while self._feed_left and self._next_feed <= t:
+            self._lay(self._next_feed)
+            self._next_feed += self.wc.feed_interval
+        dt = t - self.t
+        if dt > 0:
+            self.on_belt = [Placed(p.cutting, p.x + self.wc.belt_speed * dt, p.y, p.heading, p.lift, p.ident)
+                            for p in self.on_belt]
+        self.t = t
+        keep = [p for p in self.on_belt if p.petiole(0.0)[0] < self.wc.end_x]
+        self.fell_off += len(self.on_belt) - len(keep)
+        self.on_belt = keep
+
+    def _lay(self, when: float) -> None:
+        wc = self.wc
+        (p,) = scenes.scene(self.rng, (wc.feed_x, wc.belt_y), (0.01, 0.02 if not wc.disordered else 0.05),
+                            wc.disordered, count=1, first_ident=self.fed)
+        # Laid at `when`: carried on by the belt since then.
+        dx = wc.belt_speed * (self.t - when) if self.t > when else 0.0
+        self.on_belt.append(Placed(p.cutting, p.x + dx, p.y, p.heading, p.lift, p.ident))
+        self.fed += 1
+        self._feed_left -= 1
+
+    def grasp(self, tool: np.ndarray) -> Held | None:
+        """Close the jaws at tool pose T_base_tool: the cutting held, or None (missed)."""
+        bh = self.cfg.belt.height
+        best = None
+        for p in self.on_belt:
+            pet = p.petiole(bh)
+            stem_dir = np.array([math.cos(p.heading), math.sin(p.heading)])  # cut end → tip
+            d = tool[:2, 3] - pet[:2]
+            along, across = float(d @ stem_dir), float(d @ np.array([-stem_dir[1], stem_dir[0]]))
+            if abs(tool[2, 3] - pet[2]) > 0.004:  # the jaws must reach the stem's height
+                continue
+            # Tool −y lies along the stem towards the cut end; the jaws close across it (tool x).
+            jaw = -tool[:2, 1]
+            yaw_err = math.atan2(float(np.cross(-stem_dir, jaw)), float(jaw @ -stem_dir))
+            ok = (abs(across) <= self.wc.jaw_margin and abs(along) <= self.wc.jaw_half_length
+                  and abs(yaw_err) <= self.wc.jaw_yaw_tolerance)
+            if ok and (best is None or math.hypot(along, across) < math.hypot(best[1], best[2])):
+                best = (p, along, across)
+        if best is None:
+            return None
+        p, along, across = best
+        force = self.rng.uniform(*self.wc.grip_force)
+        limit = self.rng.normal(*self.wc.shear_limit)
+        roots = p.cutting.petiole_u + along < 0.012  # jaws on the lowest 12 mm: roots and cut end
+        self.on_belt.remove(p)
+        return Held(p, along, across, damaged=bool(force > limit or roots))
+
+    def insert(self, held: Held, tool: np.ndarray) -> dict:
+        """Stick the held cutting with the tool at T_base_tool: depth (m) and inclination (rad) it gets."""
+        ins = self.cfg.insertion
+        c = held.placed.cutting
+        down = -tool[:3, 1]  # along the stem towards the cut end
+        # The jaws hold `along` above the petiole; the cut end lies petiole_u + along further down.
+        end = tool[:3, 3] + down * (c.petiole_u + held.along)
+        surface = self.cfg.tray.origin[2]
+        depth = float(surface - end[2] + self.rng.normal(0, self.wc.medium_sigma))
+        incl = float(math.asin(np.clip(-down[2], -1, 1)) + self.rng.normal(0, self.wc.incline_sigma))
+        incl = min(incl, math.pi / 2)
+        return {"depth_m": depth, "inclination_rad": incl,
+                "depth_ok": ins.depth_range[0] <= depth <= ins.depth_range[1],
+                "vertical_ok": ins.inclination_range[0] <= incl <= ins.inclination_range[1],
+                "damaged": held.damaged, "stem_end_xyz": end.tolist()}
+
+    def dropped(self) -> bool:
+        return bool(self.rng.random() < self.wc.drop_probability)
+
+    def truth(self) -> list[Placed]:
+        return list(self.on_belt)
+
