@@ -147,8 +147,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     rig = control_on_sim(settings, w[0])
     loop, master = rig.loop, rig.master
     try:
-        loop.enable()
-        loop.wait_for(lambda st: st.mode is Mode.HOLDING, 2.0)
+        loop.enable()  # a fault while enabling is reset like any other below
         first, missed0 = loop.timing.count, loop.timing.missed
         master.reset_load()
         t0, frames0 = time.perf_counter(), perception.done if perception else 0

@@ -122,6 +122,8 @@ def run(cfg: CellConfig, detector, sc: SimConfig, workdir: Path, progress: bool 
     T_true = _perturbed(T_cal, rng, sc.calib_error_m, sc.calib_error_rad)
     wc = WorldConfig(belt_speed=cfg.belt.speed, disordered=sc.disordered, drop_probability=sc.drop_probability)
     world = World(cfg, wc, np.random.default_rng(sc.seed + 1))
+    # The belt already carries cuttings up to just before the pick zone, as on a line that runs.
+    world.prefill(cfg.belt.pick_x[0] - 0.02)
     world.feed(sc.cuttings * 3)
     rend = render.Renderer(camera, T_true, cfg.belt.height, seed=sc.seed)
     loc = Localizer(camera, T_cal, LocalizerConfig(cfg.belt.height))

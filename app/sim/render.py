@@ -74,6 +74,13 @@ class Renderer:
         self._belt_rgb = np.array([0.92, 1.0, 1.02], np.float32)
         # The belt plane's depth in this camera (mm) for every pixel.
         self._belt_depth = self._plane_depth(belt_height)
+        # Sensor noise: one bank larger than a frame, viewed at a random offset each frame. Drawing millions
+        # of fresh normals per frame would cost more than the whole scene.
+        m = 64
+        self._n_rgb = rng.normal(0, 1, (h + m, w + m, 3)).astype(np.float32)
+        self._n_grey = rng.normal(0, 1, (h + m, w + m)).astype(np.float32)
+        self._u = rng.random((h + m, w + m)).astype(np.float32)
+        self._margin = m
 
     def _plane_depth(self, z_base: float) -> np.ndarray:
         """Camera-frame z (m) of the horizontal plane z = z_base seen through each pixel."""
@@ -182,31 +189,36 @@ class Renderer:
                      tuple(float(v) for v in pet), tuple(float(v) for v in end), pl.yaw, pb, eb, 1.0 - covered)
 
     def _finish(self, img: np.ndarray, look: Look, rng: np.random.Generator) -> np.ndarray:
-        h, w = self.cam.height, self.cam.width
+        w = self.cam.width
         ramp = 1.0 + look.gradient * (np.arange(w, dtype=np.float32) / w - 0.5)
         img = img * (look.gain * ramp)[None, :, None] * np.array(look.tint, np.float32)
         if look.blur_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), look.blur_px)
-        img = img + rng.normal(0, look.noise, (h, w, 1)).astype(np.float32) \
-            + rng.normal(0, look.noise / 2, (h, w, 3)).astype(np.float32)
+        img += look.noise * self._bank(self._n_grey, rng)[:, :, None]
+        img += (look.noise / 2) * self._bank(self._n_rgb, rng)
         return np.clip(img, 0, 255).astype(np.uint8)
+
+    def _bank(self, bank: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        h, w = self.cam.height, self.cam.width
+        dy, dx = rng.integers(0, self._margin, 2)
+        return bank[dy : dy + h, dx : dx + w]
 
     def _depth_mm(self, depth_m: np.ndarray, thin: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         h, w = depth_m.shape
         sigma = 0.001 * (depth_m / 0.6) ** 2
-        z = depth_m + rng.normal(0, 1, (h, w)).astype(np.float32) * sigma
+        z = depth_m + self._bank(self._n_grey, rng) * sigma
         mm = np.round(z * 1000.0)
         # Holes: at depth edges, in the projector's shadow (offset along image x), on thin leaves, speckle.
         gx = np.abs(cv2.Sobel(depth_m, cv2.CV_32F, 1, 0, ksize=3))
         gy = np.abs(cv2.Sobel(depth_m, cv2.CV_32F, 0, 1, ksize=3))
         edge = cv2.dilate(((gx + gy) > 0.002).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-        holes = edge & (rng.random((h, w)) < 0.7)
+        holes = edge & (self._bank(self._u, rng) < 0.7)
         raised = (depth_m < self._belt_depth - 0.002).astype(np.uint8)
         proj_shadow = (np.roll(raised, 6, axis=1) > 0) & (raised == 0)
         holes |= proj_shadow
         blobs = cv2.GaussianBlur(rng.random((h // 8, w // 8)).astype(np.float32), (0, 0), 1.0)
         blobs = cv2.resize(blobs, (w, h), interpolation=cv2.INTER_NEAREST) > 0.55
         holes |= (thin > 127) & blobs
-        holes |= rng.random((h, w)) < 0.005
+        holes |= self._bank(self._u, rng) < 0.005
         mm[holes] = 0
         return np.clip(mm, 0, 65535).astype(np.uint16)

@@ -67,6 +67,21 @@ class World:
         self._feed_left += n
         self._next_feed = max(self._next_feed, self.t)
 
+    def prefill(self, until_x: float) -> None:
+        """Lay cuttings as if the feeder had been running: spaced along the belt from the feeder up to until_x,
+        the most downstream first."""
+        spacing = self.wc.belt_speed * self.wc.feed_interval
+        if spacing <= 0:
+            return
+        n = int((until_x - self.wc.feed_x) / spacing)
+        for k in range(n, 0, -1):
+            before = len(self.on_belt)
+            self._feed_left += 1
+            self._lay(self.t)
+            p = self.on_belt[before]
+            self.on_belt[before] = Placed(p.cutting, p.x + k * spacing, p.y, p.heading, p.lift, p.ident)
+        self._next_feed = self.t + self.wc.feed_interval
+
     def advance(self, t: float) -> None:
         """Move the belt to time t, feeding as scheduled; cuttings past the belt's end fall off."""
         while self._feed_left and self._next_feed <= t:
