@@ -2,6 +2,8 @@
 
   python -m models import best.pt detector.pt [--input-shape H W]
   python -m models export detector.pt --onnx detector.onnx [--opset 17]
+  python -m models train --data data.yaml [--img 320] [--epochs 30] [--weights init.pt] [--resume]
+  python -m models val [--weights W] --data data.yaml [--json] [--plot pr.png]
 
 Bad input gives one line on stderr and exit code 2.
 """
@@ -41,6 +43,19 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("train", "val"):
+        from models import train, val
+        from models.data import DatasetError
+
+        try:
+            return (train.main if argv[0] == "train" else val.main)(argv[1:])
+        except (DatasetError, ValueError) as e:  # WeightsError is a ValueError
+            print(f"models {argv[0]}: {str(e).splitlines()[0]}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print(f"models {argv[0]}: interrupted; `--resume` continues from the last checkpoint", file=sys.stderr)
+            return 130
     try:
         args = _parser().parse_args(argv)
         if args.cmd == "import":

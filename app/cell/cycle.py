@@ -160,7 +160,12 @@ class Cycle:
 
     # Planning.
     def _plan(self, waypoints: np.ndarray) -> tuple[JointTrajectory, float]:
-        p = planner.plan(self.model, waypoints, self.cc.method)
+        try:
+            p = planner.plan(self.model, waypoints, self.cc.method)
+        except planner.OutOfRange as e:
+            # The 3-5-3 overshoots a joint's range here; ruckig keeps positions inside by construction.
+            log.info("%s: %s; planning with ruckig", self.cc.method, e)
+            p = planner.plan(self.model, waypoints, "ruckig")
         return p.trajectory, p.compute_s
 
     def _plan_to(self, a: np.ndarray, b: np.ndarray) -> JointTrajectory:

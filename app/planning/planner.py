@@ -74,7 +74,25 @@ def plan(model: ArmModel, waypoints: np.ndarray, method: str = "pso", limits: Li
         _, traj = poly353.stretch_for_tcp(model, w, conventional_times(model, w, limits), limits)
     else:
         traj = ruckig_backend.plan(model, w, limits)
+    _check_range(model, traj)
     return Plan(method, traj, time.perf_counter() - t0, history)
+
+
+class OutOfRange(ValueError):
+    """Between its points the trajectory would take a joint past its range."""
+
+
+def _check_range(model: ArmModel, traj: JointTrajectory, rate: float = 1000.0) -> None:
+    # Polynomials through points inside the ranges can still overshoot between them; the control loop
+    # would refuse such a setpoint mid-motion, so the plan is refused here instead.
+    _, q, _, _ = traj.grid(rate)
+    lo, hi = q.min(axis=0), q.max(axis=0)
+    bad = np.flatnonzero((lo < model.lower - 1e-9) | (hi > model.upper + 1e-9))
+    if bad.size:
+        j = int(bad[0])
+        worst = lo[j] if lo[j] < model.lower[j] else hi[j]
+        raise OutOfRange(f"the trajectory takes J{j + 1} to {np.degrees(worst):.2f}°, outside "
+                         f"[{np.degrees(model.lower[j]):.0f}°, {np.degrees(model.upper[j]):.0f}°]")
 
 
 def check(model: ArmModel, traj: JointTrajectory, waypoints: np.ndarray, limits: Limits | None = None,

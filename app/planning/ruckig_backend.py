@@ -34,7 +34,8 @@ class RuckigSegment:
 
 
 def _leg(start: tuple[np.ndarray, np.ndarray], goal: tuple[np.ndarray, np.ndarray], vmax: np.ndarray,
-         amax: np.ndarray, jmax: np.ndarray) -> RuckigSegment:
+         amax: np.ndarray, jmax: np.ndarray, lower: np.ndarray | None = None,
+         upper: np.ndarray | None = None) -> RuckigSegment:
     otg = Ruckig(6)
     inp = InputParameter(6)
     inp.current_position, inp.current_velocity = start[0].tolist(), start[1].tolist()
@@ -42,6 +43,8 @@ def _leg(start: tuple[np.ndarray, np.ndarray], goal: tuple[np.ndarray, np.ndarra
     inp.target_position, inp.target_velocity = goal[0].tolist(), goal[1].tolist()
     inp.target_acceleration = [0.0] * 6
     inp.max_velocity, inp.max_acceleration, inp.max_jerk = vmax.tolist(), amax.tolist(), jmax.tolist()
+    if lower is not None:
+        inp.min_position, inp.max_position = lower.tolist(), upper.tolist()
     traj = Trajectory(6)
     res = otg.calculate(inp, traj)
     if res not in (Result.Working, Result.Finished):
@@ -65,7 +68,8 @@ def plan(model: ArmModel, waypoints: np.ndarray, limits: Limits | None = None,
         vmax = limits.velocity * scale
         vias = np.clip(via_velocities * scale, -vmax, vmax)
         states = [(w[0], np.zeros(6)), (w[1], vias[0]), (w[2], vias[1]), (w[3], np.zeros(6))]
-        segs = tuple(_leg(states[i], states[i + 1], vmax, limits.acceleration, model.max_jerk) for i in range(3))
+        segs = tuple(_leg(states[i], states[i + 1], vmax, limits.acceleration, model.max_jerk, model.lower, model.upper)
+                     for i in range(3))
         out = JointTrajectory(segs)
         _, q, qd, _ = out.grid(rate)
         tcp = float(np.linalg.norm(tool_velocity_batch(model, q, qd), axis=1).max())
