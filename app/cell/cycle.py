@@ -66,13 +66,13 @@ class Tracks(Protocol):
 
 @dataclass(frozen=True)
 class CycleConfig:
-    lift: float = 0.05  # m above the belt after the grasp, and above the target before it
-    approach: float = 0.05  # m above the insertion pose (along the stem)
-    retract: float = 0.05
+    lift: float = 0.035  # m above the belt after the grasp, and above the target before it
+    approach: float = 0.035  # m above the insertion pose (along the stem): the cut end clears the medium
+    retract: float = 0.035
     close_s: float = 0.10  # pneumatic actuation times
     open_s: float = 0.08
     push_s: float = 0.15
-    method: str = "pso"
+    method: str = "ruckig"
     max_sigma: float = 0.002  # m: a target whose predicted position is less certain is refused
     plan_compute_s: float = 0.05  # on the target device: the approach must be ready when the push ends
     intercept_iterations: int = 3
@@ -123,6 +123,7 @@ class Cycle:
         self._q_insert = None
         self._taken: set[int] = set()
         self._retry_at = 0.0
+        self.model_period = 0.004  # the stepping period: a precomputed plan must start within half of it
         self._cur_lb_from: np.ndarray | None = None
         self.waiting = ""
 
@@ -194,7 +195,7 @@ class Cycle:
             try:
                 pose_from = fk(self.model, q_from)
                 retract = pose_from.copy()
-                retract[:3, 3] = pose_from[:3, 3] - pose_from[:3, 1] * c.retract  # back up along the stem
+                retract[:3, 3] = pose_from[:3, 3] + pose_from[:3, 1] * c.retract  # up along the stem (tool +y)
                 q_r = self._q(retract, q_from)
                 arrive = t_leave + 1.5
                 total_plan = 0.0
@@ -213,14 +214,15 @@ class Cycle:
                     total_plan += ps
                     arrive = t_leave + traj.duration
                 length = t.stem_length if math.isfinite(t.stem_length) else self.cfg.insertion.grip_to_stem_end
-                return (t, traj, grasp, q_g, total_plan, length, xyz)
+                return (t, traj, grasp, q_g, total_plan, length, xyz, t_leave)
             except (ValueError, ik.Unreachable, ik.OutOfLimits) as e:
                 log.debug("track %d refused: %s", t.ident, e)
                 continue
         return None
 
     def _go(self, traj: JointTrajectory, now: float) -> None:
-        self.arm.play(traj)
+        if traj.duration > 0:  # already there: nothing to stream
+            self.arm.play(traj)
         self._deadline = now + traj.duration
 
     # The state machine.
@@ -276,6 +278,8 @@ class Cycle:
             return
         nxt = self._next
         self._next = None
+        if nxt is not None and abs(nxt[-1] - now) > 0.5 * self.model_period:
+            nxt = None  # planned for another start time: the cutting will not be where that plan goes
         if nxt is None and now >= self._retry_at:
             nxt = self._choose(now, q_from, now)
             # Tracks change only with frames: look again a little later, not every control period.
@@ -285,7 +289,7 @@ class Cycle:
             self.phase = "wait"
             return
         self.waiting = ""
-        t, traj, grasp, q_g, ps, length, xyz = nxt
+        t, traj, grasp, q_g, ps, length, xyz, _ = nxt
         try:
             cell = self.book.reserve()
         except TrayFull:

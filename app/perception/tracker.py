@@ -7,7 +7,7 @@ prediction of any track to a future time (where the cutting will be when the gri
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -65,7 +65,7 @@ class _Track:
     misses: int = 0
     confirmed: bool = False
     stem_length: float = math.nan
-    stem_n: int = 0
+    stem_samples: list = field(default_factory=list)
 
 
 def _wrap(a: float) -> float:
@@ -152,10 +152,9 @@ class Tracker:
         t.misses = 0
         t.confirmed = t.confirmed or t.hits >= self.cfg.confirm_hits
         t.z = 0.8 * t.z + 0.2 * float(o.petiole.xyz[2])
-        if o.stem_end is not None:  # running mean: the stem does not change length on the belt
-            t.stem_n += 1
-            length = float(np.linalg.norm(o.stem_end.xyz[:2] - o.petiole.xyz[:2]))
-            t.stem_length = length if t.stem_n == 1 else t.stem_length + (length - t.stem_length) / t.stem_n
+        if o.stem_end is not None:  # the median of what was seen: a stem end of a neighbour paired once
+            t.stem_samples.append(float(np.linalg.norm(o.stem_end.xyz[:2] - o.petiole.xyz[:2])))
+            t.stem_length = float(np.median(t.stem_samples[-25:]))
         if math.isfinite(o.yaw):
             if not math.isfinite(t.yaw):
                 t.yaw, t.yaw_sigma = o.yaw, o.yaw_sigma

@@ -36,7 +36,6 @@ class SimConfig:
     cuttings: int = 32
     seed: int = 0
     disordered: bool = False
-    period: float = 0.004
     frame_rate: float = 5.0
     perception_latency: float = 0.06  # s: TensorRT fp16 YOLOv5s on the Orin Nano, capture to tracks
     calib_error_m: float = 0.0004  # 1-σ of the twin's camera position against the cell's calibration
@@ -45,67 +44,86 @@ class SimConfig:
     drop_probability: float = 0.002  # a cutting slipping from closed jaws on the way to the tray
 
 
-class SimArm:
-    """The arm as the cycle sees it, on the twin: it follows the streamed trajectory; the valves act on
-    the world (jaws close on a cutting or on nothing, the push sticks what the jaws hold)."""
+class CanArm:
+    """The arm as the cycle sees it, through the real control stack: the CiA 402 master and the supervised
+    control loop against simulated drives and I/O node on python-can's virtual bus, in lockstep with the
+    twin's time (one control cycle per period). The valves' outputs, as the simulated I/O node receives
+    them, act on the world: jaws close on a cutting or on nothing, the push sticks what the jaws hold."""
 
-    def __init__(self, model: ArmModel, world: World, q0: np.ndarray) -> None:
+    def __init__(self, cfg: CellConfig, model: ArmModel, world: World) -> None:
+        from app.control.settings import ControlSettings
+        from app.control.valves import ValveOutputs
+        from app.sim.drives import control_on_sim
+
         self.model, self.world = model, world
-        self.q = np.array(q0, dtype=float)
-        self.traj: JointTrajectory | None = None
-        self.t0 = 0.0
+        self.rig = control_on_sim(ControlSettings.from_config(cfg), model.home, lockstep=True)
+        self.rig.loop.enable()
+        self.rig.wait_for(lambda st: st.mode.value == "holding", 5.0)
+        self._outputs = ValveOutputs()
+        self._seen = ValveOutputs()
+        self._pending = False
         self.now = 0.0
         self.held: Held | None = None
-        self.closed_empty = False
-        self.valves = {"gripper": False, "push": False, "belt": False}
         self.results: list[dict] = []
         self.dropped = 0
         self._drop_at: float | None = None
+        self._grasp_err: list[float] = []
 
     def tick(self, now: float) -> None:
+        """One control cycle of the real loop, then the world's answer to what the I/O node now outputs."""
         self.now = now
-        if self.held is not None and self._drop_at is not None and now >= self._drop_at:
-            log.info("the cutting fell from the gripper")
-            self.held, self.closed_empty, self._drop_at = None, True, None
-            self.dropped += 1
-        if self.traj is not None:
-            self.q = self.traj.sample(min(now - self.t0, self.traj.duration))[0]
-            if now - self.t0 >= self.traj.duration:
-                self.traj = None
-
-    def play(self, traj: JointTrajectory) -> None:
-        self.traj, self.t0 = traj, self.now
-
-    def busy(self) -> bool:
-        return self.traj is not None
-
-    def joints(self) -> np.ndarray:
-        return self.q.copy()
-
-    def set_valve(self, name: str, on: bool) -> None:
-        was = self.valves[name]
-        self.valves[name] = on
-        tool = fk(self.model, self.q)
-        if name == "gripper" and on and not was:
-            self.world.advance(self.now)
+        self.rig.step()
+        self._pending = False
+        io = self.rig.sim.io
+        out = self.rig.loop.status.valves
+        tool = fk(self.model, self.rig.loop.status.q_actual)
+        if out.gripper_closed and not self._seen.gripper_closed:
+            self.world.advance(now)
             before = {p.ident: p.petiole(self.world.cfg.belt.height) for p in self.world.on_belt}
             self.held = self.world.grasp(tool)
-            self.closed_empty = self.held is None
+            io.jaws_blocked = self.held is not None
             if self.held is not None:
                 self._grasp_err = (tool[:3, 3] - before[self.held.placed.ident]).tolist()
                 # A cutting slipping from the jaws does so on the way, half a second after the grasp.
-                self._drop_at = self.now + 0.5 if self.world.dropped() else None
-        elif name == "push" and on and not was and self.held is not None:
+                self._drop_at = now + 0.5 if self.world.dropped() else None
+        if out.cylinder_extended and not self._seen.cylinder_extended and self.held is not None:
             self.results.append({"ident": self.held.placed.ident, "grasp_error": self._grasp_err,
                                  **self.world.insert(self.held, tool)})
-        elif name == "gripper" and not on and was:
-            self.held, self.closed_empty = None, False
+        if not out.gripper_closed and self._seen.gripper_closed:
+            self.held, io.jaws_blocked = None, False
+        if self.held is not None and self._drop_at is not None and now >= self._drop_at:
+            log.info("the cutting fell from the gripper")
+            self.held, io.jaws_blocked, self._drop_at = None, False, None
+            self.dropped += 1
+        self._seen = out
+
+    def play(self, traj: JointTrajectory) -> None:
+        self.rig.loop.play(traj)
+        self._pending = True
+
+    def busy(self) -> bool:
+        return self._pending or self.rig.loop.status.mode.value == "moving"
+
+    def joints(self) -> np.ndarray:
+        # Where the loop holds the arm: a new trajectory must start exactly there.
+        return self.rig.loop.status.q_command.copy()
+
+    def set_valve(self, name: str, on: bool) -> None:
+        from dataclasses import replace
+
+        field_name = {"gripper": "gripper_closed", "push": "cylinder_extended", "belt": "belt_running"}[name]
+        self._outputs = replace(self._outputs, **{field_name: on})
+        self.rig.loop.set_valves(self._outputs)
 
     def gripper_closed_empty(self) -> bool | None:
-        return self.closed_empty
+        return self.rig.loop.status.inputs.gripper_closed
 
     def fault(self) -> str | None:
-        return None
+        f = self.rig.loop.status.fault
+        return None if f is None else str(f)
+
+    def close(self) -> None:
+        self.rig.close()
 
 
 def _perturbed(T: np.ndarray, rng: np.random.Generator, pos: float, rot: float) -> np.ndarray:
@@ -128,7 +146,7 @@ def run(cfg: CellConfig, detector, sc: SimConfig, workdir: Path, progress: bool 
     rend = render.Renderer(camera, T_true, cfg.belt.height, seed=sc.seed)
     loc = Localizer(camera, T_cal, LocalizerConfig(cfg.belt.height))
     tracker = Tracker(TrackerConfig(belt_speed_prior=cfg.belt.speed))
-    arm = SimArm(model, world, model.home)
+    arm = CanArm(cfg, model, world)
     workdir.mkdir(parents=True, exist_ok=True)
     book_path = workdir / "traybook.json"
     if book_path.exists():
@@ -136,10 +154,18 @@ def run(cfg: CellConfig, detector, sc: SimConfig, workdir: Path, progress: bool 
     book = TrayBook.open(book_path, cfg.tray.rows * cfg.tray.cols)
     cycle = Cycle(cfg, model, arm, tracker, book, CycleConfig())
     frame_rng = np.random.default_rng(sc.seed + 2)
-    t, next_frame, pending = 0.0, 0.0, []
     cycle.start(0.0)
+    period = arm.rig.settings.period  # the twin's time steps are the control loop's cycles
+    try:
+        _loop(sc, cycle, arm, world, rend, loc, tracker, detector, cfg, frame_rng, period, progress)
+    finally:
+        arm.close()
+    return report(cycle.records, arm.results, world, cfg, world.t)
+
+
+def _loop(sc, cycle, arm, world, rend, loc, tracker, detector, cfg, frame_rng, period, progress) -> None:
+    t, next_frame, pending, seq = 0.0, 0.0, [], 0
     handled = lambda: len(cycle.records)  # noqa: E731
-    seq = 0
     while handled() < sc.cuttings and t < sc.time_limit:
         if t >= next_frame:
             world.advance(t)
@@ -156,10 +182,10 @@ def run(cfg: CellConfig, detector, sc: SimConfig, workdir: Path, progress: bool 
         if progress and cycle.state == RUNNING:
             sys.stderr.write(f"\rt {t:6.1f} s  handled {handled()}/{sc.cuttings}  phase {cycle.phase:<9} "
                              f"tracks {len(tracker.tracks())} {cycle.waiting:<12}")
-        t = round(t + sc.period, 9)
+        t = round(t + period, 9)
+    world.advance(t)
     if progress:
         sys.stderr.write("\n")
-    return report(cycle.records, arm.results, world, cfg, t)
 
 
 def report(records: list[CuttingRecord], results: list[dict], world: World, cfg: CellConfig, t_end: float) -> dict:

@@ -27,7 +27,7 @@ from app.sim.cuttings import Placed
 @dataclass(frozen=True)
 class WorldConfig:
     belt_speed: float = 0.02
-    feed_interval: float = 1.6  # s between cuttings laid on the belt
+    feed_interval: float = 3.4  # s between cuttings laid on the belt: head to tail, 17 cm apart at 5 cm/s
     feed_x: float = -0.30  # where the feeder lays them (base x of the petiole)
     belt_y: float = 0.32
     disordered: bool = False
