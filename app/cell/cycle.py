@@ -119,8 +119,6 @@ class Cycle:
         self._next: tuple | None = None  # (track, traj, grasp pose, q_grasp, plan_s, stem_length)
         self._cur: CuttingRecord | None = None
         self._cur_cell: int | None = None
-        self._q_grasp = None
-        self._q_insert = None
         self._taken: set[int] = set()
         self._retry_at = 0.0
         self.model_period = 0.004  # the stepping period: a precomputed plan must start within half of it
@@ -138,7 +136,7 @@ class Cycle:
     def pause(self) -> None:
         if self.state == RUNNING:
             self.state = PAUSED
-            log.info("paused")
+            log.info("pausing after the current cutting")
 
     def resume(self) -> None:
         if self.state == PAUSED:
@@ -234,15 +232,14 @@ class Cycle:
             if self._cur_cell is not None and self.phase in ("approach", "closing"):
                 self.book.release(self._cur_cell)  # nothing went into the tray yet
             return
-        if self.state in (IDLE, FAULT, PAUSED) and not (self.state == PAUSED and self.arm.busy()):
-            return
-        if self.arm.busy():
+        if self.state in (IDLE, FAULT) or self.arm.busy():
             return
         if self.state == HOMING:
             self.state, self.phase = RUNNING, "wait"
-            self._q_insert = None
             log.info("running")
         if self.phase in ("wait", "released"):
+            if self.state == PAUSED:  # a pause takes effect between cuttings: the current one is finished
+                return
             if self.state == STOPPING:
                 self.state, self.phase = IDLE, "none"
                 self.arm.set_valve("belt", False)
@@ -299,7 +296,6 @@ class Cycle:
         self._cur = CuttingRecord(track=t.ident, cell=cell, t_start=now, target_xyz=xyz.tolist(),
                                   stem_length=length, plan_s=[ps])
         self._cur_cell = cell
-        self._q_grasp = q_g
         self._cur_lb_from = q_from
         self._go(traj, now)
         self.phase = "approach"
