@@ -1,6 +1,7 @@
 """The simulated cell, run like the paper's whole-machine test on a few cuttings: the real detector,
 localiser, tracker, IK and planner against the twin."""
 
+import json
 import math
 
 import pytest
@@ -35,7 +36,7 @@ def test_a_short_run_sticks_its_cuttings(short_run):
 
 def test_the_same_seed_gives_the_same_report(short_run, detector, tmp_path):
     again = cell.run(config.load(), detector, cell.SimConfig(cuttings=2, seed=3), tmp_path, progress=False)
-    assert again == short_run
+    assert json.dumps(again, sort_keys=True) == json.dumps(short_run, sort_keys=True)  # NaN-safe equality
 
 
 def test_a_cutting_that_falls_from_the_gripper_is_counted_and_the_cell_goes_on(detector, tmp_path):
