@@ -42,12 +42,12 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     cam = calibration.load_camera()
     T = calibration.load_handeye().T_base_camera
     rate = 10.0
-    world = World(cfg, WorldConfig(belt_speed=speed, disordered=args.disordered, feed_x=-0.40,
-                                   feed_interval=max(0.035 / max(speed, 1e-3), 0.5)), np.random.default_rng(args.seed))
+    # The feeding of the cell: head to tail along the belt (the world's default spacing), the view full.
+    wc = WorldConfig(belt_speed=speed, disordered=args.disordered, feed_x=-0.40)
+    world = World(cfg, wc, np.random.default_rng(args.seed))
+    world.prefill(0.40)
     world.feed(10_000)
-    # Start with the view already full: run the belt forward before the first frame.
-    warm = 0.75 / max(speed, 1e-3) if speed > 0 else 0.0
-    world.advance(warm)
+    warm = 0.0
     rend = render.Renderer(cam, T, cfg.belt.height, seed=args.seed)
     loc = Localizer(cam, T, LocalizerConfig(cfg.belt.height))
     tracker = Tracker(TrackerConfig(belt_speed_prior=speed))
