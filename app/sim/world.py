@@ -119,7 +119,8 @@ class World:
                 continue
             # Tool −y lies along the stem towards the cut end; the jaws close across it (tool x).
             jaw = -tool[:2, 1]
-            yaw_err = math.atan2(float(np.cross(-stem_dir, jaw)), float(jaw @ -stem_dir))
+            a = -stem_dir
+            yaw_err = math.atan2(float(a[0] * jaw[1] - a[1] * jaw[0]), float(jaw @ a))
             ok = (abs(across) <= self.wc.jaw_margin and abs(along) <= self.wc.jaw_half_length
                   and abs(yaw_err) <= self.wc.jaw_yaw_tolerance)
             if ok and (best is None or math.hypot(along, across) < math.hypot(best[1], best[2])):
