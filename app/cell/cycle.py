@@ -107,13 +107,12 @@ def rest_to_rest_time(a: np.ndarray, b: np.ndarray, vmax: np.ndarray, amax: np.n
 
 class Cycle:
     def __init__(self, cfg: CellConfig, model: ArmModel, arm: Arm, tracks: Tracks, book: TrayBook,
-                 cc: CycleConfig | None = None, on_record=None) -> None:
+                 cc: CycleConfig | None = None) -> None:
         self.cfg, self.model, self.arm, self.tracker, self.book = cfg, model, arm, tracks, book
         self.cc = cc or CycleConfig()
         self.state = IDLE
         self.phase = "none"
         self.records: list[CuttingRecord] = []
-        self.on_record = on_record or (lambda rec: None)
         self._cells = layout.tray_cells(cfg)
         self._deadline = 0.0
         self._next: tuple | None = None  # (track, traj, grasp pose, q_grasp, plan_s, stem_length)
@@ -346,7 +345,6 @@ class Cycle:
         self.records.append(rec)
         if rec.outcome == "planted":
             self.book.finish(rec.cell, True, asdict(rec))
-        self.on_record(rec)
         self._cur, self._cur_cell = None, None
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app import calibration, transforms
+from app import calibration, layout, transforms
 from app.cell.cycle import RUNNING, CuttingRecord, Cycle, CycleConfig
 from app.cell.traybook import TrayBook
 from app.config import CellConfig
@@ -65,7 +65,6 @@ class CanArm:
         self.now = 0.0
         self.held: Held | None = None
         self.results: list[dict] = []
-        self.dropped = 0
         self._drop_at: float | None = None
         self._grasp_err: list[float] = []
 
@@ -94,7 +93,6 @@ class CanArm:
         if self.held is not None and self._drop_at is not None and now >= self._drop_at:
             log.info("the cutting fell from the gripper")
             self.held, io.jaws_blocked, self._drop_at = None, False, None
-            self.dropped += 1
         self._seen = out
 
     def play(self, traj: JointTrajectory) -> None:
@@ -160,7 +158,7 @@ def run(cfg: CellConfig, detector, sc: SimConfig, workdir: Path, progress: bool 
         _loop(sc, cycle, arm, world, rend, loc, tracker, detector, cfg, frame_rng, period, progress)
     finally:
         arm.close()
-    return report(cycle.records, arm.results, world, cfg, world.t)
+    return report(cycle.records, arm.results, cfg, world.t)
 
 
 def _loop(sc, cycle, arm, world, rend, loc, tracker, detector, cfg, frame_rng, period, progress) -> None:
@@ -188,7 +186,7 @@ def _loop(sc, cycle, arm, world, rend, loc, tracker, detector, cfg, frame_rng, p
         sys.stderr.write("\n")
 
 
-def report(records: list[CuttingRecord], results: list[dict], world: World, cfg: CellConfig, t_end: float) -> dict:
+def report(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, t_end: float) -> dict:
     done = [r for r in records if r.outcome == "planted"]
     n = len(records)
     ends = [r.t_end for r in done]
@@ -199,8 +197,6 @@ def report(records: list[CuttingRecord], results: list[dict], world: World, cfg:
     grasp_err = np.array([[abs(a) for a in r["grasp_error"]] for r in results]) if results else np.zeros((0, 3))
     lb = [r.lower_bound_s for r in done if math.isfinite(r.lower_bound_s)]
     # Insertion error: where the cut end went against the nearest cell centre at the configured depth.
-    from app import layout
-
     cells = layout.tray_cells(cfg)
     ins_err = []
     for r in results:
