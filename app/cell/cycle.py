@@ -30,6 +30,7 @@ from app.kinematics.model import ArmModel
 from app.perception.tracker import TrackState
 from app.planning import planner
 from app.planning.trajectory import JointTrajectory
+from app.record.sink import NullSink, Sink
 
 log = logging.getLogger("cell")
 
@@ -107,10 +108,12 @@ def rest_to_rest_time(a: np.ndarray, b: np.ndarray, vmax: np.ndarray, amax: np.n
 
 class Cycle:
     def __init__(self, cfg: CellConfig, model: ArmModel, arm: Arm, tracks: Tracks, book: TrayBook,
-                 cc: CycleConfig | None = None) -> None:
+                 cc: CycleConfig | None = None, sink: Sink | None = None) -> None:
         self.cfg, self.model, self.arm, self.tracker, self.book = cfg, model, arm, tracks, book
         self.cc = cc or CycleConfig()
-        self.state = IDLE
+        self.sink = sink or NullSink()
+        self._now = 0.0
+        self._state = IDLE
         self.phase = "none"
         self.records: list[CuttingRecord] = []
         self._cells = layout.tray_cells(cfg)
@@ -123,6 +126,16 @@ class Cycle:
         self.model_period = 0.004  # the stepping period: a precomputed plan must start within half of it
         self._cur_lb_from: np.ndarray | None = None
         self.waiting = ""
+
+    @property
+    def state(self) -> str:
+        return self._state
+
+    @state.setter
+    def state(self, new: str) -> None:
+        if new != self._state:
+            self._state = new
+            self.sink.state(self._now, new)
 
     # Operator commands.
     def start(self, now: float) -> None:
@@ -224,9 +237,11 @@ class Cycle:
 
     # The state machine.
     def step(self, now: float) -> None:
+        self._now = now
         cause = self.arm.fault()
         if cause and self.state != FAULT:
-            self.state = FAULT
+            self._state = FAULT
+            self.sink.state(now, FAULT, cause)
             log.error("fault: %s", cause)
             if self._cur_cell is not None and self.phase in ("approach", "closing"):
                 self.book.release(self._cur_cell)  # nothing went into the tray yet
@@ -298,6 +313,8 @@ class Cycle:
         self._cur_lb_from = q_from
         self._go(traj, now)
         self.phase = "approach"
+        self.sink.target(now, {"track": t.ident, "cell": cell, "xyz": xyz.tolist(), "yaw": float(t.yaw),
+                               "arrive_s": now + traj.duration, "stem_length": length})
 
     def _grasped(self, now: float) -> None:
         rec = self._cur
@@ -343,6 +360,7 @@ class Cycle:
     def _record(self, now: float) -> None:
         rec = self._cur
         self.records.append(rec)
+        self.sink.cutting(now, asdict(rec))
         if rec.outcome == "planted":
             self.book.finish(rec.cell, True, asdict(rec))
         self._cur, self._cur_cell = None, None

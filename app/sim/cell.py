@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,9 @@ from app.kinematics.model import ArmModel
 from app.perception.localize import Localizer, LocalizerConfig
 from app.perception.tracker import Tracker, TrackerConfig
 from app.planning.trajectory import JointTrajectory
+from app.record.sink import NullSink, Sink
 from app.sim import render
+from app.sim.camera import SimCamera
 from app.sim.world import Held, World, WorldConfig
 
 log = logging.getLogger("sim")
@@ -129,61 +131,103 @@ def _perturbed(T: np.ndarray, rng: np.random.Generator, pos: float, rot: float) 
     return T @ d
 
 
-def run(cfg: CellConfig, detector, sc: SimConfig, workdir: Path, progress: bool = True) -> dict:
+class SimCell:
+    """The twin and the real cell on one simulated clock, advanced one control period per `step()`. The
+    caller owns pacing: `run` steps as fast as it can; the service paces it to the wall clock."""
+
+    def __init__(self, cfg: CellConfig, detector, sc: SimConfig, workdir: Path, sink: Sink | None = None,
+                 fresh: bool = True) -> None:
+        rng = np.random.default_rng(sc.seed)
+        self.cfg, self.sc, self.detector = cfg, sc, detector
+        self.sink = sink or NullSink()
+        self.model = ArmModel.from_config(cfg)
+        self.camera_info = calibration.load_camera()
+        self.T_base_camera = calibration.load_handeye().T_base_camera
+        T_true = _perturbed(self.T_base_camera, rng, sc.calib_error_m, sc.calib_error_rad)
+        wc = WorldConfig(belt_speed=cfg.belt.speed, disordered=sc.disordered,
+                         drop_probability=sc.drop_probability)
+        self.world = World(cfg, wc, np.random.default_rng(sc.seed + 1))
+        # The belt already carries cuttings up to just before the pick zone, as on a line that runs.
+        self.world.prefill(cfg.belt.pick_x[0] - 0.02)
+        self.world.feed(sc.cuttings * 3)
+        self.t = 0.0
+        rend = render.Renderer(self.camera_info, T_true, cfg.belt.height, seed=sc.seed)
+        self.camera = SimCamera(self.world, rend, np.random.default_rng(sc.seed + 2), lambda: self.t)
+        self.localizer = Localizer(self.camera_info, self.T_base_camera, LocalizerConfig(cfg.belt.height))
+        self.tracker = Tracker(TrackerConfig(belt_speed_prior=cfg.belt.speed))
+        self.arm = CanArm(cfg, self.model, self.world)
+        workdir.mkdir(parents=True, exist_ok=True)
+        book_path = workdir / "traybook.json"
+        if fresh and book_path.exists():
+            book_path.unlink()
+        self.book = TrayBook.open(book_path, cfg.tray.rows * cfg.tray.cols)
+        self.cycle = Cycle(cfg, self.model, self.arm, self.tracker, self.book, CycleConfig(), sink=self.sink)
+        self.period = self.arm.rig.settings.period  # the twin's time steps are the control loop's cycles
+        self._next_frame = 0.0
+        self._pending: list = []
+        self._valves: dict[str, bool] = {}
+
+    def handled(self) -> int:
+        return len(self.cycle.records)
+
+    def done(self) -> bool:
+        return self.handled() >= self.sc.cuttings or self.t >= self.sc.time_limit
+
+    def step(self) -> None:
+        """One control period: a frame when one is due, perception results whose latency has passed, one
+        cycle of the control loop, one step of the cycle."""
+        t, sc = self.t, self.sc
+        if t >= self._next_frame:
+            frame = self.camera.read()
+            self.sink.frame(frame)
+            self._pending.append((t + sc.perception_latency, frame))
+            self._next_frame += 1.0 / sc.frame_rate
+        while self._pending and self._pending[0][0] <= t:
+            _, frame = self._pending.pop(0)
+            dets = self.detector.detect(frame.rgb)
+            obs = self.localizer.observe(dets, frame.depth, frame.stamp)
+            tracks = self.tracker.update(obs, frame.stamp)
+            self.sink.detections(frame.stamp, frame.seq, dets)
+            self.sink.observations(frame.stamp, obs)
+            self.sink.tracks(frame.stamp, tracks)
+        self.arm.tick(t)
+        st = self.arm.rig.loop.status
+        self.sink.joints(t, st.q_command, st.q_actual)
+        valves = asdict(st.valves)
+        if valves != self._valves:
+            self.sink.valves(t, valves)
+            self._valves = valves
+        self.cycle.step(t)
+        self.t = round(t + self.period, 9)
+
+    def progress_line(self) -> str:
+        c = self.cycle
+        return (f"t {self.t:6.1f} s  handled {self.handled()}/{self.sc.cuttings}  phase {c.phase:<9} "
+                f"tracks {len(self.tracker.tracks())} {c.waiting:<12}")
+
+    def report(self) -> dict:
+        self.world.advance(self.t)
+        return report(self.cycle.records, self.arm.results, self.cfg, self.world.t)
+
+    def close(self) -> None:
+        self.arm.close()
+
+
+def run(cfg: CellConfig, detector, sc: SimConfig, workdir: Path, progress: bool = True,
+        sink: Sink | None = None) -> dict:
     """Run the twin until sc.cuttings cuttings were handled (stuck or missed); the report's figures."""
-    rng = np.random.default_rng(sc.seed)
-    model = ArmModel.from_config(cfg)
-    camera = calibration.load_camera()
-    T_cal = calibration.load_handeye().T_base_camera
-    T_true = _perturbed(T_cal, rng, sc.calib_error_m, sc.calib_error_rad)
-    wc = WorldConfig(belt_speed=cfg.belt.speed, disordered=sc.disordered, drop_probability=sc.drop_probability)
-    world = World(cfg, wc, np.random.default_rng(sc.seed + 1))
-    # The belt already carries cuttings up to just before the pick zone, as on a line that runs.
-    world.prefill(cfg.belt.pick_x[0] - 0.02)
-    world.feed(sc.cuttings * 3)
-    rend = render.Renderer(camera, T_true, cfg.belt.height, seed=sc.seed)
-    loc = Localizer(camera, T_cal, LocalizerConfig(cfg.belt.height))
-    tracker = Tracker(TrackerConfig(belt_speed_prior=cfg.belt.speed))
-    arm = CanArm(cfg, model, world)
-    workdir.mkdir(parents=True, exist_ok=True)
-    book_path = workdir / "traybook.json"
-    if book_path.exists():
-        book_path.unlink()
-    book = TrayBook.open(book_path, cfg.tray.rows * cfg.tray.cols)
-    cycle = Cycle(cfg, model, arm, tracker, book, CycleConfig())
-    frame_rng = np.random.default_rng(sc.seed + 2)
-    cycle.start(0.0)
-    period = arm.rig.settings.period  # the twin's time steps are the control loop's cycles
+    cell = SimCell(cfg, detector, sc, workdir, sink)
+    cell.cycle.start(0.0)
     try:
-        _loop(sc, cycle, arm, world, rend, loc, tracker, detector, cfg, frame_rng, period, progress)
+        while not cell.done():
+            cell.step()
+            if progress and cell.cycle.state == RUNNING:
+                sys.stderr.write("\r" + cell.progress_line())
+        if progress:
+            sys.stderr.write("\n")
     finally:
-        arm.close()
-    return report(cycle.records, arm.results, cfg, world.t)
-
-
-def _loop(sc, cycle, arm, world, rend, loc, tracker, detector, cfg, frame_rng, period, progress) -> None:
-    t, next_frame, pending, seq = 0.0, 0.0, [], 0
-    handled = lambda: len(cycle.records)  # noqa: E731
-    while handled() < sc.cuttings and t < sc.time_limit:
-        if t >= next_frame:
-            world.advance(t)
-            frame, _ = rend.render(world.truth(), frame_rng, stamp=t, seq=seq, belt_offset=cfg.belt.speed * t)
-            pending.append((t + sc.perception_latency, frame))
-            next_frame += 1.0 / sc.frame_rate
-            seq += 1
-        while pending and pending[0][0] <= t:
-            _, frame = pending.pop(0)
-            obs = loc.observe(detector.detect(frame.rgb), frame.depth, frame.stamp)
-            tracker.update(obs, frame.stamp)
-        arm.tick(t)
-        cycle.step(t)
-        if progress and cycle.state == RUNNING:
-            sys.stderr.write(f"\rt {t:6.1f} s  handled {handled()}/{sc.cuttings}  phase {cycle.phase:<9} "
-                             f"tracks {len(tracker.tracks())} {cycle.waiting:<12}")
-        t = round(t + period, 9)
-    world.advance(t)
-    if progress:
-        sys.stderr.write("\n")
+        cell.close()
+    return cell.report()
 
 
 def report(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, t_end: float) -> dict:

@@ -1,0 +1,1 @@
+"""Recording what the cell did (MCAP, Foxglove schemas) and replaying recorded frames."""
