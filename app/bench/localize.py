@@ -3,9 +3,9 @@
 A belt at the given speed carries cuttings (ordered or disordered) through the camera's view; frames at
 10 Hz. Keys: mean_abs_dx_mm, mean_abs_dy_mm, mean_abs_dz_mm (detections paired with the true petiole
 within 10 mm), yaw_err_deg_median, id_switches (a cutting's confirmed track identity changing),
-false_tracks (confirmed tracks that never follow a cutting), missed_cuttings (cuttings seen in ≥ 10 frames
+false_tracks (confirmed tracks that never follow a cutting in view), missed_cuttings (cuttings seen in ≥ 10 frames
 whose track was never confirmed), prediction_err_mm_at_1s (every confirmed track predicted one second
-ahead against the truth then), frame_ms (median per frame of localiser + tracker, after the detector).
+ahead against the truth then, while the petiole is in view), frame_ms (median per frame of localiser + tracker, after the detector).
 """
 
 from __future__ import annotations
@@ -24,6 +24,10 @@ from app.perception.localize import Localizer, LocalizerConfig
 from app.perception.tracker import Tracker, TrackerConfig
 from app.sim import render
 from app.sim.world import World, WorldConfig
+
+
+def _in_image(px: np.ndarray, cam: calibration.CameraInfo) -> bool:
+    return bool(0 <= px[0] < cam.width and 0 <= px[1] < cam.height)
 
 
 def main(argv: list[str], config_path: str | None = None) -> int:
@@ -65,6 +69,9 @@ def main(argv: list[str], config_path: str | None = None) -> int:
         world.advance(t)
         frame, truths = rend.render(world.truth(), rng, stamp=t, belt_offset=speed * t)
         truth_xy = {tr.ident: np.array(tr.petiole_xyz) for tr in truths}
+        # Tracks against every cutting whose petiole is in view, the ones cut by the image edge included.
+        on_view = {p.ident: p.petiole(cfg.belt.height) for p in world.on_belt}
+        on_view = {i: xyz for i, xyz in on_view.items() if _in_image(rend.pixel(xyz[None])[0], cam)}
         dets = det.detect(frame.rgb)
         t0 = time.perf_counter()
         obs = loc.observe(dets, frame.depth, t)
@@ -86,7 +93,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
             if not s.confirmed or s.misses:
                 continue
             confirmed_tracks.add(s.ident)
-            d = {i: np.linalg.norm(s.xy - xy[:2]) for i, xy in truth_xy.items()}
+            d = {i: np.linalg.norm(s.xy - xy[:2]) for i, xy in on_view.items()}
             if d:
                 i = min(d, key=d.get)
                 if d[i] < 0.010:
@@ -97,8 +104,8 @@ def main(argv: list[str], config_path: str | None = None) -> int:
                     assigned[i] = s.ident
                     pending_pred.append((round(t + 1.0, 6), i, tracker.predict(s.ident, t + 1.0).xy))
         for _, i, xy in [x for x in pending_pred if x[0] == round(t, 6)]:
-            if i in truth_xy:
-                pred_err.append(float(np.linalg.norm(xy - truth_xy[i][:2])))
+            if i in on_view:
+                pred_err.append(float(np.linalg.norm(xy - on_view[i][:2])))
         pending_pred = [x for x in pending_pred if x[0] > round(t, 6)]
     errs = np.array(errs).reshape(-1, 3)
     out = {

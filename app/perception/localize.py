@@ -32,6 +32,7 @@ class LocalizerConfig:
     depth_sigma_at_06: float = 0.001  # m at 0.6 m, growing with the square of the range
     agree_sigmas: float = 4.0
     pair_distance: tuple[float, float] = (0.02, 0.07)  # petiole ↔ stem end, m
+    edge_margin: float = 2.0  # px: boxes reaching nearer the image edge are cut by it
 
 
 @dataclass(frozen=True)
@@ -122,11 +123,17 @@ class Localizer:
         cov_cam = cov_cam + var * np.outer(ray, ray)  # p = s·ray: the range's variance along the ray
         return WorldPoint(R @ p_cam + t, R @ cov_cam @ R.T, cls, conf, (u, v), source, n)
 
+    def _inside(self, box: tuple[float, float, float, float]) -> bool:
+        m = self.cfg.edge_margin
+        return box[0] >= m and box[1] >= m and box[2] <= self.cam.width - m and box[3] <= self.cam.height - m
+
     def observe(self, detections: list, depth_mm: np.ndarray | None, stamp: float) -> list[CuttingObservation]:
         """Detections (with .cls, .conf, .grasp (u, v)) of one frame → one observation per petiole, its yaw
         from the stem end paired with it (Hungarian on the world distance, gated by the stem's geometry)."""
-        pets = [self.point(*d.grasp, depth_mm, PETIOLE, d.conf) for d in detections if d.cls == PETIOLE]
-        ends = [self.point(*d.grasp, depth_mm, STEM_END, d.conf) for d in detections if d.cls == STEM_END]
+        # A box the image edge cuts has its centre pulled inwards: not the petiole's position.
+        whole = [d for d in detections if self._inside(d.box)]
+        pets = [self.point(*d.grasp, depth_mm, PETIOLE, d.conf) for d in whole if d.cls == PETIOLE]
+        ends = [self.point(*d.grasp, depth_mm, STEM_END, d.conf) for d in whole if d.cls == STEM_END]
         pairs: dict[int, int] = {}
         if pets and ends:
             lo, hi = self.cfg.pair_distance

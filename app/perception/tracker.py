@@ -22,6 +22,10 @@ class TrackerConfig:
     belt_speed_prior: float = 0.02  # m/s, the configured belt speed
     accel_sigma: float = 0.0001  # m/s²: a motor-driven belt runs at a steady speed (white acceleration)
     cross_sigma: float = 0.0001  # m/s²: cuttings hardly drift across the belt
+    belt_speed_prior_sigma: float = 0.01  # m/s: how far the belt may run from its configured speed
+    cross_speed_sigma: float = 0.002  # m/s: a newly seen cutting's drift across the belt
+    belt_sigma_floor: float = 0.0003  # m/s: what the tracks cannot tell of one cutting against the belt
+    belt_outlier: float = 0.01  # m/s off the median: not riding the belt
     gate_sigmas: float = 4.0
     gate_floor: float = 0.006  # m: never gate tighter than this
     confirm_hits: int = 3
@@ -82,13 +86,16 @@ class Tracker:
         self._stamp: float | None = None
 
     def _new_filter(self, obs: CuttingObservation) -> KalmanFilter:
+        """A new cutting starts at the belt's velocity with the belt's uncertainty: it lies on the belt, and
+        the belt's velocity is known far better from the long tracks than a young track's own few frames
+        could tell it. That is what makes a track predictable soon after it is born."""
         kf = KalmanFilter(dim_x=4, dim_z=2)
         kf.H = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
-        d = np.array(self.cfg.belt_direction, dtype=float)
-        v0 = d / np.linalg.norm(d) * self.belt_speed()
+        v0, cov_v = self.belt_velocity()
         kf.x = np.array([obs.petiole.xyz[0], obs.petiole.xyz[1], v0[0], v0[1]])
-        kf.P = np.diag([obs.petiole.cov[0, 0], obs.petiole.cov[1, 1], 0.01**2, 0.005**2])
+        kf.P = np.zeros((4, 4))
         kf.P[:2, :2] = obs.petiole.cov[:2, :2]
+        kf.P[2:, 2:] = cov_v
         return kf
 
     def _predict(self, kf: KalmanFilter, dt: float) -> None:
@@ -104,12 +111,34 @@ class Tracker:
         kf.Q = np.kron(g, acc)  # state order (x, y, vx, vy): blocks of (position, velocity)
         kf.predict()
 
-    def belt_speed(self) -> float:
-        """Median speed along the belt of the confirmed tracks; the configured speed until there are some."""
+    def belt_velocity(self) -> tuple[np.ndarray, np.ndarray]:
+        """The belt's velocity (m/s, base x-y) and its covariance: the inverse-variance mean of the confirmed
+        tracks' velocities (a track far off the median, e.g. one in the gripper, left out); until there are
+        some, the configured speed along the belt, loosely."""
         d = np.array(self.cfg.belt_direction, dtype=float)
         d /= np.linalg.norm(d)
-        speeds = [float(t.kf.x[2:] @ d) for t in self._tracks if t.confirmed and t.hits >= 5]
-        return float(np.median(speeds)) if speeds else self.cfg.belt_speed_prior
+        n = np.array([-d[1], d[0]])
+        floor = self.cfg.belt_sigma_floor**2 * np.eye(2)
+        ts = [t for t in self._tracks if t.confirmed and t.hits >= self.cfg.confirm_hits + 2]
+        if not ts:
+            s_along, s_cross = self.cfg.belt_speed_prior_sigma, self.cfg.cross_speed_sigma
+            return d * self.cfg.belt_speed_prior, s_along**2 * np.outer(d, d) + s_cross**2 * np.outer(n, n)
+        vs = np.array([t.kf.x[2:] for t in ts])
+        med = np.median(vs, axis=0)
+        info, acc = np.zeros((2, 2)), np.zeros(2)
+        for t, v in zip(ts, vs, strict=True):
+            if np.linalg.norm(v - med) > self.cfg.belt_outlier:
+                continue
+            w = np.linalg.inv(t.kf.P[2:, 2:] + floor)
+            info += w
+            acc += w @ v
+        cov = np.linalg.inv(info)
+        return cov @ acc, cov + floor
+
+    def belt_speed(self) -> float:
+        """Speed along the belt (m/s)."""
+        d = np.array(self.cfg.belt_direction, dtype=float)
+        return float(self.belt_velocity()[0] @ (d / np.linalg.norm(d)))
 
     def update(self, observations: list[CuttingObservation], stamp: float) -> list[TrackState]:
         """Advance every track to `stamp`, associate, correct, give birth and delete. Returns all tracks."""
