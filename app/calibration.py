@@ -63,7 +63,8 @@ class HandEye:
     residual_rad: float | None = None
 
 
-def _read(path: Path | str) -> dict[str, Any]:
+def read_yaml(path: Path | str) -> dict[str, Any]:
+    """A calibration file's top-level mapping (CalibrationError if it is missing or not YAML)."""
     p = Path(path)
     try:
         data = yaml.safe_load(p.read_text(encoding="utf-8"))
@@ -91,7 +92,7 @@ def _numbers(path: Path | str, data: dict[str, Any], key: str, n: int) -> np.nda
 
 
 def load_camera(path: Path | str = DEFAULT_CAMERA) -> CameraInfo:
-    d = _read(path)
+    d = read_yaml(path)
     for key in ("image_width", "image_height"):
         if not isinstance(d.get(key), int) or d[key] <= 0:
             raise CalibrationError(path, key, "a positive integer")
@@ -105,7 +106,9 @@ def load_camera(path: Path | str = DEFAULT_CAMERA) -> CameraInfo:
     return CameraInfo(int(d["image_width"]), int(d["image_height"]), K, D, str(d.get("camera_name", "camera")))
 
 
-def save_camera(path: Path | str, cam: CameraInfo, rms: float | None = None) -> None:
+def save_camera(path: Path | str, cam: CameraInfo, rms: float | None = None, extra: dict | None = None,
+                note: str = "") -> None:
+    """Write the ROS camera_info layout; `extra` adds keys after it (how the calibration was made)."""
     P = np.zeros((3, 4))
     P[:, :3] = cam.K
     data = {
@@ -118,7 +121,8 @@ def save_camera(path: Path | str, cam: CameraInfo, rms: float | None = None) -> 
     }
     if rms is not None:
         data["rms_px"] = float(rms)
-    _atomic_write(path, yaml.safe_dump(data, sort_keys=False))
+    data.update(extra or {})
+    _atomic_write(path, (f"# {note}\n" if note else "") + yaml.safe_dump(data, sort_keys=False))
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -140,7 +144,7 @@ def matrix_to_quat(r: np.ndarray) -> np.ndarray:
 
 
 def load_handeye(path: Path | str = DEFAULT_HANDEYE) -> HandEye:
-    d = _read(path)
+    d = read_yaml(path)
     t = _numbers(path, d, "translation", 3)
     q = _numbers(path, d, "rotation", 4)
     if abs(np.linalg.norm(q) - 1.0) > 1e-3:
@@ -152,7 +156,8 @@ def load_handeye(path: Path | str = DEFAULT_HANDEYE) -> HandEye:
     return HandEye(T, res.get("translation_m"), res.get("rotation_rad"))
 
 
-def save_handeye(path: Path | str, he: HandEye, note: str = "") -> None:
+def save_handeye(path: Path | str, he: HandEye, note: str = "", extra: dict | None = None) -> None:
+    """Write translation + quaternion; `extra` adds keys after them (how the calibration was made)."""
     data: dict[str, Any] = {
         "parent_frame": "base", "child_frame": "camera",
         "translation": [float(x) for x in he.T_base_camera[:3, 3]],
@@ -160,6 +165,7 @@ def save_handeye(path: Path | str, he: HandEye, note: str = "") -> None:
     }
     if he.residual_m is not None:
         data["residuals"] = {"translation_m": float(he.residual_m), "rotation_rad": float(he.residual_rad or 0.0)}
+    data.update(extra or {})
     text = (f"# {note}\n" if note else "") + yaml.safe_dump(data, sort_keys=False)
     _atomic_write(path, text)
 
