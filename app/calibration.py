@@ -122,7 +122,8 @@ def save_camera(path: Path | str, cam: CameraInfo, rms: float | None = None, ext
     if rms is not None:
         data["rms_px"] = float(rms)
     data.update(extra or {})
-    _atomic_write(path, (f"# {note}\n" if note else "") + yaml.safe_dump(data, sort_keys=False))
+    text = yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
+    _atomic_write(path, (f"# {note}\n" if note else "") + text)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -166,7 +167,7 @@ def save_handeye(path: Path | str, he: HandEye, note: str = "", extra: dict | No
     if he.residual_m is not None:
         data["residuals"] = {"translation_m": float(he.residual_m), "rotation_rad": float(he.residual_rad or 0.0)}
     data.update(extra or {})
-    text = (f"# {note}\n" if note else "") + yaml.safe_dump(data, sort_keys=False)
+    text = (f"# {note}\n" if note else "") + yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
     _atomic_write(path, text)
 
 

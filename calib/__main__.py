@@ -109,9 +109,9 @@ def _solve_handeye(args: argparse.Namespace, folder: Path, cfg: config.CellConfi
         print(f"{len(samples)} samples: {handeye.RECOMMENDED_SAMPLES} or more are recommended for 1 mm",
               file=sys.stderr)
     res = handeye.solve(samples, cam)
-    std = check.camera_std(calibration.read_yaml(cam_path))
+    cov = check.camera_covariance(calibration.read_yaml(cam_path))
     points = layout.pick_zone_points(cfg, 3, 3)
-    predicted = check.predicted_error(cam, std, samples, res, points)
+    predicted = check.predicted_error(cam, cov, samples, res, points)
     return cam, board, samples, res, float(np.sqrt(np.mean(predicted ** 2)))
 
 
@@ -259,11 +259,15 @@ def cmd_sim(args: argparse.Namespace) -> int:
     simulate.write_views(views, truth.CAMERA, parse(truth.INTRINSICS_BOARD), args.views, args.seed)
     base = ["--config", args.config] if args.config else []
     rc = main([*base, "intrinsics", "--images", str(views), "--board", truth.INTRINSICS_BOARD,
-               "-o", args.camera_out])
+               "-o", args.camera_out, "--picture", str(work / "coverage.png")])
     if rc:
         return rc
+    # The poses are planned from the camera mount as designed, as a technician's first calibration is.
+    guess = work / "design_handeye.yaml"
+    calibration.save_handeye(guess, calibration.HandEye(truth.NOMINAL_T_BASE_CAMERA), note="the design's camera mount")
     return main([*base, "handeye", "--auto", "--sim", "--samples", str(work / "samples"), "--n", str(args.samples),
-                 "--seed", str(args.seed), "--camera", args.camera_out, "-o", args.handeye_out])
+                 "--seed", str(args.seed), "--camera", args.camera_out, "--guess", str(guess),
+                 "-o", args.handeye_out])
 
 
 # ---- parser --------------------------------------------------------------------------------------------

@@ -3,8 +3,9 @@
 The predicted error is the calibration's own share of the grasp error at the pick zone: a point on the
 belt seen at a pixel is put where the calibrated camera says; how far that is from where it is follows
 from the uncertainty of the calibration, propagated to first order:
-- the intrinsics' 1-σ (from calibrateCamera) one parameter at a time, each time re-solving the hand–eye
-  (which takes up part of an intrinsics error: the total effect, not the partial one);
+- the intrinsics' covariance (with its correlations), one σ along each of its principal directions, each
+  time re-solving the hand–eye (which takes up part of an intrinsics error: the total effect, not the
+  partial one);
 - the hand–eye pose's covariance from its refinement.
 The result is the expected RMS of the 3-D error over a grid of the pick zone.
 
@@ -68,27 +69,32 @@ def pixels_of(cam: CameraInfo, T_base_camera: np.ndarray, points: np.ndarray) ->
     return cam.project(points @ T[:3, :3].T + T[:3, 3])
 
 
-def _with_intrinsic(cam: CameraInfo, i: int, delta: float) -> CameraInfo:
+def _with_intrinsics(cam: CameraInfo, delta: np.ndarray) -> CameraInfo:
+    """The camera with fx, fy, cx, cy, k1, k2, p1, p2, k3 moved by delta."""
     K, D = cam.K.copy(), cam.D.copy()
-    if i < 4:
-        K[(0, 1, 0, 1)[i], (0, 1, 2, 2)[i]] += delta
-    else:
-        D[i - 4] += delta
+    K[0, 0] += delta[0]
+    K[1, 1] += delta[1]
+    K[0, 2] += delta[2]
+    K[1, 2] += delta[3]
+    D += delta[4:]
     return replace(cam, K=K, D=D)
 
 
-def predicted_error(cam: CameraInfo, cam_std: np.ndarray, samples: list[handeye.Sample],
+def predicted_error(cam: CameraInfo, cam_cov: np.ndarray, samples: list[handeye.Sample],
                     result: handeye.HandEyeResult, points: np.ndarray) -> np.ndarray:
-    """Expected RMS 3-D error (m) at each base point (N, 3) on the belt, from the calibration's uncertainty."""
+    """Expected RMS 3-D error (m) at each base point (N, 3) on the belt, from the calibration's uncertainty
+    (cam_cov: the intrinsics' 9 × 9 covariance)."""
     T_bc, T_tb = result.best.T_base_camera, result.best.T_tool_board
     z = float(points[0, 2])
     px = pixels_of(cam, T_bc, points)
     here = on_plane(cam, T_bc, px, z)
     var = np.zeros(len(points))
-    for i, sd in enumerate(cam_std):
-        if not sd > 0:  # a parameter held fixed (k3) has no spread
+    # Along each principal direction of the intrinsics' covariance, one σ: independent contributions.
+    w, V = np.linalg.eigh(cam_cov)
+    for lam, vec in zip(w, V.T, strict=True):
+        if not lam > 0:
             continue
-        other = _with_intrinsic(cam, i, float(sd))
+        other = _with_intrinsics(cam, math.sqrt(lam) * vec)
         T_bc2, _, _, _ = handeye.refine(samples, other, T_bc, T_tb)
         d = on_plane(other, T_bc2, px, z) - here
         var += np.sum(d * d, axis=1)
@@ -109,10 +115,15 @@ def true_error(cam: CameraInfo, T_base_camera: np.ndarray, cam_true: CameraInfo,
     return np.linalg.norm(on_plane(cam, T_base_camera, px, float(points[0, 2])) - points, axis=1)
 
 
-def camera_std(data: dict) -> np.ndarray:
-    """The 1-σ of the intrinsics a camera file records (zeros where it records none)."""
-    std = (data.get("calibration") or {}).get("std") or {}
-    return np.array([float(std.get(k, 0.0)) for k in INTRINSIC_KEYS])
+def camera_covariance(data: dict) -> np.ndarray:
+    """The intrinsics' 9 × 9 covariance a camera file records; from its standard deviations alone where it
+    records no covariance; zeros where it records neither."""
+    rec = data.get("calibration") or {}
+    cov = rec.get("covariance")
+    if isinstance(cov, list) and len(cov) == 81:
+        return np.array(cov, dtype=float).reshape(9, 9)
+    std = rec.get("std") or {}
+    return np.diag([float(std.get(k, 0.0)) ** 2 for k in INTRINSIC_KEYS])
 
 
 def verify(camera_path: Path | str = calibration.DEFAULT_CAMERA,

@@ -295,12 +295,13 @@ def refine(samples: list[Sample], cam: CameraInfo, T_base_camera: np.ndarray, T_
 
 
 def solve(samples: list[Sample], cam: CameraInfo) -> HandEyeResult:
+    # Motions about one axis stay degenerate however many samples are added: say so first.
+    problem = rotation_axes_problem([s.T_base_tool for s in samples]) if len(samples) > 1 else None
+    if problem:
+        raise CalibrationFailed(problem)
     if len(samples) < MIN_SAMPLES:
         raise CalibrationFailed(f"the board was found in {len(samples)} sample(s), at least {MIN_SAMPLES} are needed "
                                 f"({RECOMMENDED_SAMPLES} or more for 1 mm): take more samples")
-    problem = rotation_axes_problem([s.T_base_tool for s in samples])
-    if problem:
-        raise CalibrationFailed(problem)
     sols = opencv_solutions(samples, cam)
     if not sols:
         raise CalibrationFailed("no hand–eye method found a solution: check the joints belong to the images")

@@ -1,6 +1,26 @@
-# Nominal eye-to-hand mount: camera 0.6 m above the belt, looking straight down, image x along the belt.
-# `python -m calib handeye` replaces it with a measured one.
+# python -m calib handeye: 20 samples of /tmp/csim-ship3/samples, refined (daniilidis)
 parent_frame: base
 child_frame: camera
-translation: [0.0, 0.32, 0.8]
-rotation: [1.0, 0.0, 0.0, 0.0]
+translation: [0.0013742600204838828, 0.3211915690443044, 0.7990346994188037]
+rotation: [-0.999997626999936, 0.0007048143957091021, 0.0013489681847556085, 0.0015586904762696164]
+residuals: {translation_m: 2.781285426069343e-05, rotation_rad: 0.00021105149041576485}
+calibration:
+  method: refined (daniilidis)
+  samples: 20
+  board: chessboard:9x6:0.025
+  camera: b1429077be1f1a93
+  residual_rms_px: 0.061770716636580514
+  residual_max_m: 4.8616502607522574e-05
+  predicted_grasp_error_m: 1.6709381046702846e-05
+  std_translation_m: [5.517635914372828e-06, 5.733328257809992e-06, 2.5898742875613613e-06]
+  std_rotation_rad: [1.2058318427694476e-05, 1.1601752426189437e-05, 6.629428022122801e-06]
+  methods:
+    shah: {rms_m: 2.8668142617957622e-05, rms_rad: 0.00020417459508849714, rms_px: 0.06713535928386605}
+    li: {rms_m: 2.9257058466833132e-05, rms_rad: 0.0002041781024573319, rms_px: 0.06800980904481861}
+    tsai: {rms_m: 3.1548459145137434e-05, rms_rad: 0.00021095920189007956, rms_px: 0.07215671424896573}
+    park: {rms_m: 2.8260415904683266e-05, rms_rad: 0.000204175937598155, rms_px: 0.0661403783246889}
+    horaud: {rms_m: 2.8270810526663068e-05, rms_rad: 0.0002041745950884961, rms_px: 0.0661472422150597}
+    andreff: {rms_m: 3.8809493596757726e-05, rms_rad: 0.00020417846151411619, rms_px: 0.08696277721238004}
+    daniilidis: {rms_m: 2.9461372717852754e-05, rms_rad: 0.0002098681242064322, rms_px: 0.06535737063198495}
+    refined (daniilidis): {rms_m: 2.781285426069343e-05, rms_rad: 0.00021105149041576485,
+      rms_px: 0.061770716636580514}

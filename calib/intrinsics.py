@@ -51,6 +51,7 @@ class Intrinsics:
     camera: CameraInfo
     rms_px: float
     std: np.ndarray  # 1-σ of fx, fy, cx, cy, k1, k2, p1, p2, k3
+    covariance: np.ndarray  # 9 × 9 of the same (zero rows and columns for a parameter held fixed)
     views: list[ViewError]
     coverage: Coverage
     rvecs: list[np.ndarray] = field(repr=False, default_factory=list)
@@ -61,6 +62,7 @@ class Intrinsics:
                 "rejected_views": [v.name for v in self.views if v.rejected],
                 "std": {k: float(s) for k, s in zip(("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"),
                                                      self.std, strict=True)},
+                "covariance": [float(v) for v in self.covariance.ravel()],
                 "coverage": {"cells": self.coverage.cells, "max_tilt_deg": self.coverage.max_tilt_deg,
                              "problems": list(self.coverage.problems)}}
 
@@ -108,7 +110,7 @@ def calibrate(views: list[View], size: tuple[int, int], name: str = "camera", fi
     rejected: set[int] = set()
     flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
     while True:
-        rms, K, D, rvecs, tvecs, std, per_view = _solve([views[i] for i in kept], size, flags)
+        rms, K, D, rvecs, tvecs, per_view = _solve([views[i] for i in kept], size, flags)
         med = float(np.median(per_view))
         worst = int(np.argmax(per_view))
         # Only a view clearly apart from the rest is dropped, one at a time, and never below the minimum.
@@ -125,8 +127,9 @@ def calibrate(views: list[View], size: tuple[int, int], name: str = "camera", fi
             errors.append(ViewError(v.name, len(v.detection.ids), err, True))
         else:
             errors.append(ViewError(v.name, len(v.detection.ids), float(pv[i]), False))
-    cov = coverage([views[i] for i in kept], rvecs, size)
-    return Intrinsics(cam, float(rms), std, errors, cov, [np.asarray(r).ravel() for r in rvecs])
+    cov = covariance([views[i] for i in kept], cam, rvecs, tvecs, fix_k3)
+    used = coverage([views[i] for i in kept], rvecs, size)
+    return Intrinsics(cam, float(rms), np.sqrt(np.diag(cov)), cov, errors, used, [np.asarray(r).ravel() for r in rvecs])
 
 
 def _solve(views: list[View], size: tuple[int, int], flags: int):
@@ -135,10 +138,32 @@ def _solve(views: list[View], size: tuple[int, int], flags: int):
     w, h = size
     K0 = np.array([[max(w, h), 0, w / 2], [0, max(w, h), h / 2], [0, 0, 1]], dtype=np.float64)
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    rms, K, D, rvecs, tvecs, std_in, _, per_view = cv2.calibrateCameraExtended(
+    rms, K, D, rvecs, tvecs, _, _, per_view = cv2.calibrateCameraExtended(
         obj, img, size, K0, np.zeros(5), flags=flags, criteria=crit)
-    std = np.asarray(std_in).ravel()[:9]
-    return rms, K, np.asarray(D).ravel()[:5], rvecs, tvecs, std, np.asarray(per_view).ravel()
+    return rms, K, np.asarray(D).ravel()[:5], rvecs, tvecs, np.asarray(per_view).ravel()
+
+
+def covariance(views: list[View], cam: CameraInfo, rvecs, tvecs, fix_k3: bool) -> np.ndarray:
+    """The intrinsics' full 9 × 9 covariance (fx, fy, cx, cy, k1, k2, p1, p2, k3), from the Jacobian of every
+    corner's reprojection over the intrinsics and every view's pose, the views' poses marginalised out.
+    OpenCV gives only the standard deviations; the correlations (fx with fy above all) decide how much of
+    an intrinsics error the hand–eye takes up, so the check needs them."""
+    n_in = 8 if fix_k3 else 9
+    n = n_in + 6 * len(views)
+    JtJ, r2, m = np.zeros((n, n)), 0.0, 0
+    for i, v in enumerate(views):
+        proj, jac = cv2.projectPoints(v.detection.object_points, rvecs[i], tvecs[i], cam.K, cam.D)
+        r = proj.reshape(-1, 2) - v.detection.pixels
+        r2, m = r2 + float(np.sum(r * r)), m + r.size
+        J = np.zeros((jac.shape[0], n))
+        J[:, :n_in] = jac[:, 6:6 + n_in]
+        J[:, n_in + 6 * i:n_in + 6 * i + 6] = jac[:, :6]
+        JtJ += J.T @ J
+    sigma2 = r2 / max(m - n, 1)
+    full = np.linalg.inv(JtJ) * sigma2
+    out = np.zeros((9, 9))
+    out[:n_in, :n_in] = full[:n_in, :n_in]
+    return out
 
 
 def _view_error(v: View, cam: CameraInfo, size: tuple[int, int]) -> float:
