@@ -6,7 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from app import calibration
+from app import calibration, transforms
 from app.perception.localize import PETIOLE, STEM_END, Localizer, LocalizerConfig, robust_depth
 from app.perception.tracker import Tracker, TrackerConfig
 from app.sim import cuttings, render
@@ -21,12 +21,16 @@ class Det:
 
 @pytest.fixture(scope="module")
 def cam():
-    return calibration.load_camera()
+    # The design's camera (principal point at the image centre), not the shipped calibration: the hand
+    # computations below rely on it.
+    K = np.array([[1100.0, 0.0, 640.0], [0.0, 1100.0, 512.0], [0.0, 0.0, 1.0]])
+    return calibration.CameraInfo(1280, 1024, K, np.array([-0.05, 0.02, 0.0, 0.0, 0.0]))
 
 
 @pytest.fixture(scope="module")
 def T():
-    return calibration.load_handeye().T_base_camera
+    # The design's mount: 0.6 m above the belt, looking straight down.
+    return transforms.make([0.0, 0.32, 0.8], (math.pi, 0.0, 0.0))
 
 
 def test_back_projection_matches_a_hand_computation(cam, T, cfg):
