@@ -3,9 +3,10 @@
 A belt at the given speed carries cuttings (ordered or disordered) through the camera's view; frames at
 10 Hz. Keys: mean_abs_dx_mm, mean_abs_dy_mm, mean_abs_dz_mm (detections paired with the true petiole
 within 10 mm), yaw_err_deg_median, id_switches (a cutting's confirmed track identity changing),
-false_tracks (confirmed tracks that never follow a cutting in view), missed_cuttings (cuttings seen in ≥ 10 frames
-whose track was never confirmed), prediction_err_mm_at_1s (every confirmed track predicted one second
-ahead against the truth then, while the petiole is in view), frame_ms (median per frame of localiser + tracker, after the detector).
+false_tracks (confirmed tracks that never follow a cutting in view), missed_cuttings (cuttings seen in
+≥ 10 frames whose track was never confirmed), prediction_err_mm_at_1s (every confirmed track predicted one
+second ahead against the truth then, while the petiole is in view), frame_ms (median per frame of localiser
++ tracker, after the detector).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 from app import calibration, config
 from app.perception.localize import Localizer, LocalizerConfig
 from app.perception.tracker import Tracker, TrackerConfig
-from app.sim import render
+from app.sim import render, truth
 from app.sim.world import World, WorldConfig
 
 
@@ -52,7 +53,8 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     world.prefill(0.40)
     world.feed(10_000)
     warm = 0.0
-    rend = render.Renderer(cam, T, cfg.belt.height, seed=args.seed)
+    # The twin's true camera draws; the localiser computes with the calibrated files.
+    rend = render.Renderer(truth.CAMERA, truth.T_BASE_CAMERA, cfg.belt.height, seed=args.seed)
     loc = Localizer(cam, T, LocalizerConfig(cfg.belt.height))
     tracker = Tracker(TrackerConfig(belt_speed_prior=speed))
     rng = np.random.default_rng(args.seed + 1)

@@ -3,7 +3,8 @@ belt, camera, arm and valves, on simulated time (deterministic for a seed).
 
 Time advances in control periods. Frames are captured at the camera's rate and their detections reach the
 tracker after the configured perception latency of the target device, stamped with the capture time. The
-cell's calibration is an estimate: the twin's true camera pose differs from it by a realistic error.
+cell's calibration is an estimate: the twin renders through its true camera (app.sim.truth), the cell
+computes with the files the calibration CLI made from views of that camera.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app import calibration, layout, transforms
+from app import calibration, layout
 from app.cell.cycle import RUNNING, CuttingRecord, Cycle, CycleConfig
 from app.cell.traybook import TrayBook
 from app.config import CellConfig
@@ -26,7 +27,7 @@ from app.perception.localize import Localizer, LocalizerConfig
 from app.perception.tracker import Tracker, TrackerConfig
 from app.planning.trajectory import JointTrajectory
 from app.record.sink import NullSink, Sink
-from app.sim import render
+from app.sim import render, truth
 from app.sim.camera import SimCamera
 from app.sim.world import Held, World, WorldConfig
 
@@ -40,8 +41,6 @@ class SimConfig:
     disordered: bool = False
     frame_rate: float = 5.0
     perception_latency: float = 0.06  # s: TensorRT fp16 YOLOv5s on the Orin Nano, capture to tracks
-    calib_error_m: float = 0.0004  # 1-σ of the twin's camera position against the cell's calibration
-    calib_error_rad: float = 0.0005
     time_limit: float = 600.0  # simulated seconds
     drop_probability: float = 0.002  # a cutting slipping from closed jaws on the way to the tray
 
@@ -126,24 +125,17 @@ class CanArm:
         self.rig.close()
 
 
-def _perturbed(T: np.ndarray, rng: np.random.Generator, pos: float, rot: float) -> np.ndarray:
-    d = transforms.make(rng.normal(0, pos, 3), rng.normal(0, rot, 3))
-    return T @ d
-
-
 class SimCell:
     """The twin and the real cell on one simulated clock, advanced one control period per `step()`. The
     caller owns pacing: `run` steps as fast as it can; the service paces it to the wall clock."""
 
     def __init__(self, cfg: CellConfig, detector, sc: SimConfig, workdir: Path, sink: Sink | None = None,
                  fresh: bool = True) -> None:
-        rng = np.random.default_rng(sc.seed)
         self.cfg, self.sc, self.detector = cfg, sc, detector
         self.sink = sink or NullSink()
         self.model = ArmModel.from_config(cfg)
         self.camera_info = calibration.load_camera()
         self.T_base_camera = calibration.load_handeye().T_base_camera
-        T_true = _perturbed(self.T_base_camera, rng, sc.calib_error_m, sc.calib_error_rad)
         wc = WorldConfig(belt_speed=cfg.belt.speed, disordered=sc.disordered,
                          drop_probability=sc.drop_probability)
         self.world = World(cfg, wc, np.random.default_rng(sc.seed + 1))
@@ -151,7 +143,8 @@ class SimCell:
         self.world.prefill(cfg.belt.pick_x[0] - 0.02)
         self.world.feed(sc.cuttings * 3)
         self.t = 0.0
-        rend = render.Renderer(self.camera_info, T_true, cfg.belt.height, seed=sc.seed)
+        # The twin's camera is the true one; the cell computes with what `python -m calib sim` measured of it.
+        rend = render.Renderer(truth.CAMERA, truth.T_BASE_CAMERA, cfg.belt.height, seed=sc.seed)
         self.camera = SimCamera(self.world, rend, np.random.default_rng(sc.seed + 2), lambda: self.t)
         self.localizer = Localizer(self.camera_info, self.T_base_camera, LocalizerConfig(cfg.belt.height))
         self.tracker = Tracker(TrackerConfig(belt_speed_prior=cfg.belt.speed))
