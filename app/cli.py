@@ -276,6 +276,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--weights", help=f"detector weights (default {DEFAULT_WEIGHTS})")
     s.add_argument("--workdir", default="out/sim", help="tray book and other state of the simulated cell")
     s.set_defaults(func=cmd_run)
+
+    from app.service import commands as service_commands
+
+    service_commands.register(sub)  # serve, ctl, config
     return p
 
 

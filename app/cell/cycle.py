@@ -248,9 +248,11 @@ class Cycle:
             return
         if self.state in (IDLE, FAULT) or self.arm.busy():
             return
-        if self.state == HOMING:
-            self.state, self.phase = RUNNING, "wait"
-            log.info("running")
+        if self.phase == "homing":  # homed; a stop while homing ends here too, not in a phase it never leaves
+            if self.state == HOMING:
+                self.state = RUNNING
+                log.info("running")
+            self.phase = "wait"
         if self.phase in ("wait", "released"):
             if self.state == PAUSED:  # a pause takes effect between cuttings: the current one is finished
                 return

@@ -1,0 +1,218 @@
+"""The service's subcommands: serve (the one process under systemd), ctl (the operator's client) and
+config check. This module composes the cell: it alone picks the simulated or the hardware parts."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+from app.record.sink import NullSink, Sink
+
+DEFAULT_SOCKET = Path("/run/cuttage/ctl.sock")
+
+# Exit codes of ctl: 0 done, 1 the cell refused the command, 2 bad usage, 3 the service cannot be reached.
+CTL_REFUSED, CTL_UNREACHABLE = 1, 3
+
+
+def null_sink(recording_dir: Path) -> Sink:
+    """No recording. The MCAP recorder plugs in here: a factory of the recording folder, closed on exit."""
+    return NullSink()
+
+
+SINK_FACTORY: Callable[[Path], Sink] = null_sink
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    s = sub.add_parser("serve", help="run the cell as a service (systemd notify, watchdog, control socket)")
+    s.add_argument("--sim", action="store_true", help="the simulated cell, whatever service.mode says")
+    s.add_argument("--socket", type=Path, help="control socket (default: service.socket)")
+    s.add_argument("--socket-group", help="group of the control socket (default: service.socket_group)")
+    s.add_argument("--data-dir", type=Path, help="tray book folder (default: service.data_dir)")
+    s.add_argument("--recording-dir", type=Path, help="recordings (default: service.recording_dir)")
+    s.add_argument("--stop-timeout", type=float, help="s to finish the current cutting on SIGTERM")
+    s.add_argument("--weights", help="detector weights (default: the shipped ones)")
+    s.add_argument("--cuttings", type=int, default=32, help="sim: cuttings (3× as many fed)")
+    s.add_argument("--seed", type=int, default=0, help="sim: the twin's seed")
+    s.add_argument("--disordered", action="store_true", help="sim: cuttings at any yaw, touching")
+    s.set_defaults(func=cmd_serve)
+
+    from app.service.ctlsocket import COMMANDS
+
+    s = sub.add_parser("ctl", help="command the running cell service")
+    s.add_argument("command", choices=COMMANDS)
+    s.add_argument("--socket", type=Path, help=f"control socket (default: --config's service.socket, else "
+                                                f"{DEFAULT_SOCKET})")
+    s.add_argument("--json", action="store_true", help="the reply as JSON")
+    s.add_argument("--timeout", type=float, default=5.0, help="s to wait for the answer")
+    s.set_defaults(func=cmd_ctl)
+
+    s = sub.add_parser("config", help="cell configuration tools")
+    cs = s.add_subparsers(dest="config_cmd", required=True, parser_class=type(s))
+    c = cs.add_parser("check", help="validate a configuration file (exit 0 when usable, 2 when not)")
+    c.add_argument("file")
+    s.set_defaults(func=cmd_config)
+
+
+def cmd_config(args: argparse.Namespace) -> int:
+    from app.calibration import CalibrationError
+    from app.cli import UsageError
+    from app.config import ConfigError
+    from app.service import configcheck
+
+    try:
+        print(configcheck.check(args.file))
+    except (ConfigError, CalibrationError) as e:
+        raise UsageError(str(e)) from None
+    return 0
+
+
+def _settings(args: argparse.Namespace):
+    from app.cli import UsageError, _load_config
+    from app.config import ConfigError
+    from app.service import settings as service_settings
+
+    cfg = _load_config(args.config)
+    try:
+        s = service_settings.from_config(cfg)
+    except ConfigError as e:
+        raise UsageError(str(e)) from None
+    return cfg, s
+
+
+def cmd_ctl(args: argparse.Namespace) -> int:
+    from app.service.ctlsocket import CtlError, request
+
+    path = args.socket or (_settings(args)[1].socket if args.config else DEFAULT_SOCKET)
+    try:
+        reply = request(path, args.command, args.timeout)
+    except CtlError as e:
+        print(f"app ctl: {e}", file=sys.stderr)
+        return CTL_UNREACHABLE
+    if not reply["ok"]:
+        print(f"app ctl: {reply.get('error', 'refused')}", file=sys.stderr)
+        return CTL_REFUSED
+    if args.json:
+        print(json.dumps(reply.get("status", reply)))
+    elif args.command == "status":
+        print(_status_text(reply["status"]))
+    else:
+        print(f"{args.command}: ok (the cell is {reply.get('state', '?')})")
+    return 0
+
+
+def _status_text(s: dict) -> str:
+    tray, ctl = s["tray"], s["control"]
+    lines = [
+        f"cell      {s['state']} ({s['phase']}){'; ' + s['waiting'] if s['waiting'] else ''} [{s['mode']}]",
+        f"tray      {tray['id']}: {tray['planted']}/{tray['cells']} planted, {tray['failed']} failed, "
+        f"{tray['unknown']} unknown, next cell {tray['next_cell']}",
+        f"cuttings  {s['cuttings']['handled']} handled, {s['cuttings']['planted']} planted since start",
+        f"control   {ctl['mode']}" + (f", FAULT {ctl['fault']}" if ctl["fault"] else "")
+        + "; valves " + ", ".join(f"{k} {'on' if v else 'off'}" for k, v in ctl["valves"].items()),
+    ]
+    if s.get("real_time") is not None:
+        lines.append(f"sim       {100 * s['real_time']:.0f} % of real time")
+    if s["age_s"] > 1.0:
+        lines.append(f"WARNING   this status is {s['age_s']:.1f} s old: the control loop is not stepping")
+    return "\n".join(lines)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from app import calibration
+    from app.cli import UsageError, open_detector
+    from app.config import ConfigError
+    from app.service.ctlsocket import ControlServer, CtlError
+    from app.service.hardware import StartError
+    from app.service.notify import Notifier
+    from app.service.runtime import Service
+
+    # Under systemd stdout is the journal: one line per event, no timestamps (journald has them).
+    sys.stdout.reconfigure(line_buffering=True)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stdout, force=True,
+                        format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("canopen").setLevel(logging.WARNING)  # its SDO and NMT chatter at boot is not events
+    log = logging.getLogger("service")
+    cfg, s = _settings(args)
+    s = replace(s, mode="sim" if args.sim else s.mode, socket=args.socket or s.socket,
+                socket_group=s.socket_group if args.socket_group is None else args.socket_group,
+                data_dir=args.data_dir or s.data_dir, recording_dir=args.recording_dir or s.recording_dir,
+                stop_timeout=s.stop_timeout if args.stop_timeout is None else args.stop_timeout)
+    if s.stop_timeout <= 0:
+        raise UsageError("app serve: --stop-timeout must be positive")
+    if args.cuttings < 1:
+        raise UsageError("app serve: --cuttings must be at least 1")
+    notifier = Notifier()
+    log.info("starting: %s cell, configuration %s", s.mode, cfg.path)
+    notifier.status("starting: calibration")
+    try:
+        camera = calibration.load_camera(s.camera_calibration)
+        calibration.load_handeye(s.handeye)
+    except calibration.CalibrationError as e:
+        raise UsageError(f"calibration: {e}") from None
+    log.info("calibration: %s, %s", s.camera_calibration, s.handeye)
+    for d in (s.data_dir, s.recording_dir):
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise UsageError(f"app serve: cannot create {d}: {e.strerror}") from None
+    source = None
+    try:
+        if s.mode == "hardware":
+            from app.service.hardware import open_camera
+
+            notifier.status("starting: camera")
+            source = open_camera(s, camera)
+        notifier.status("starting: detector (load and warm-up)")
+        import torch
+
+        torch.set_num_threads(s.detector_threads)
+        detector = open_detector(args.weights)
+        log.info("detector loaded and warmed up")
+        sink = SINK_FACTORY(s.recording_dir)
+        notifier.status("starting: bus and drives")
+        try:
+            cell, loop, healthy = _compose(cfg, s, source, detector, sink, args)
+        except BaseException:
+            sink.close()
+            raise
+        source = None  # the cell owns it now
+        service = Service(cell, loop, s, sink, notifier, healthy)
+        server = ControlServer(s.socket, s.socket_group, service.handle)
+        try:
+            server.start()
+        except CtlError as e:
+            cell.close()
+            sink.close()
+            raise StartError(str(e)) from None
+        try:
+            return service.run()
+        finally:
+            server.close()
+    except ConfigError as e:
+        raise UsageError(str(e)) from None
+    except (StartError, ValueError) as e:  # ValueError: an unreadable tray book
+        print(f"app serve: {e}", file=sys.stderr)
+        notifier.status(f"failed: {e}")
+        return 1
+    finally:
+        if source is not None:
+            source.close()
+
+
+def _compose(cfg, s, source, detector, sink: Sink, args: argparse.Namespace):
+    """(cell, its control loop, a health check) for the configured mode."""
+    if s.mode == "sim":
+        from app.sim.cell import SimCell, SimConfig
+
+        sc = SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered)
+        cell = SimCell(cfg, detector, sc, s.data_dir, sink=sink, fresh=False)  # the tray book survives
+        return cell, cell.arm.rig.loop, None
+    from app.service.hardware import HardwareCell
+
+    cell = HardwareCell(cfg, s, source, detector, sink)
+    return cell, cell.loop, cell.healthy

@@ -1,0 +1,30 @@
+"""python -m app config check FILE: every section of a cell configuration, and the files it names, checked
+the way the service will read them at start. Exit 0 when usable, 2 with the first problem in one line."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from app import calibration, config
+from app.control.settings import ControlSettings
+from app.service import settings as service_settings
+
+# Sections some part of the cell reads; another one is most likely a typo and is named on stderr.
+KNOWN_SECTIONS = ("arm", "tool", "layout", "insertion", "bus", "valves", "control", "service", "camera")
+
+
+def check(path: Path | str) -> str:
+    """A one-line summary of a valid file; raises ConfigError or CalibrationError with the first problem."""
+    cfg = config.load(path)  # arm, tool, layout, insertion
+    control = ControlSettings.from_config(cfg)  # bus, valves, control
+    svc = service_settings.from_config(cfg)  # service, camera
+    calibration.load_camera(svc.camera_calibration)
+    calibration.load_handeye(svc.handeye)
+    for name in cfg.tables:
+        if name not in KNOWN_SECTIONS:
+            print(f"{path}: section [{name}] is read by no part of the cell (a typo?)", file=sys.stderr)
+    b = control.bus
+    return (f"{path}: ok: mode {svc.mode}; bus {b.interface} {b.channel} at {b.bitrate} bit/s, "
+            f"SYNC {b.period * 1e3:g} ms; valves {control.valves.backend}; socket {svc.socket}; "
+            f"data {svc.data_dir}")
