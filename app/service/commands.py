@@ -15,8 +15,10 @@ from app.record.sink import NullSink, Sink
 
 DEFAULT_SOCKET = Path("/run/cuttage/ctl.sock")
 
-# Exit codes of ctl: 0 done, 1 the cell refused the command, 2 bad usage, 3 the service cannot be reached.
+# Exit codes of ctl: 0 done, 1 the cell refused the command (or, for status, its loop is not stepping),
+# 2 bad usage, 3 the service cannot be reached.
 CTL_REFUSED, CTL_UNREACHABLE = 1, 3
+STALE_S = 5.0  # s: a status this old means the control loop is stuck
 
 
 def null_sink(recording_dir: Path) -> Sink:
@@ -35,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--data-dir", type=Path, help="tray book folder (default: service.data_dir)")
     s.add_argument("--recording-dir", type=Path, help="recordings (default: service.recording_dir)")
     s.add_argument("--stop-timeout", type=float, help="s to finish the current cutting on SIGTERM")
-    s.add_argument("--weights", help="detector weights (default: the shipped ones)")
+    s.add_argument("--weights", help="detector weights (default: service.weights)")
     s.add_argument("--cuttings", type=int, default=32, help="sim: cuttings (3× as many fed)")
     s.add_argument("--seed", type=int, default=0, help="sim: the twin's seed")
     s.add_argument("--disordered", action="store_true", help="sim: cuttings at any yaw, touching")
@@ -100,6 +102,8 @@ def cmd_ctl(args: argparse.Namespace) -> int:
         print(json.dumps(reply.get("status", reply)))
     elif args.command == "status":
         print(_status_text(reply["status"]))
+    if args.command == "status" and reply["status"]["age_s"] > STALE_S:
+        return CTL_REFUSED
     else:
         print(f"{args.command}: ok (the cell is {reply.get('state', '?')})")
     return 0
@@ -117,7 +121,7 @@ def _status_text(s: dict) -> str:
     ]
     if s.get("real_time") is not None:
         lines.append(f"sim       {100 * s['real_time']:.0f} % of real time")
-    if s["age_s"] > 1.0:
+    if s["age_s"] > 2.0:
         lines.append(f"WARNING   this status is {s['age_s']:.1f} s old: the control loop is not stepping")
     return "\n".join(lines)
 
@@ -171,7 +175,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(s.detector_threads)
-        detector = open_detector(args.weights)
+        detector = open_detector(args.weights or (str(s.weights) if s.weights else None))
         log.info("detector loaded and warmed up")
         sink = SINK_FACTORY(s.recording_dir)
         notifier.status("starting: bus and drives")

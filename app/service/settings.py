@@ -23,6 +23,7 @@ class ServiceSettings:
     camera_calibration: Path
     handeye: Path
     camera_device: str
+    weights: Path | None  # detector weights; None: the shipped models/weights/detector.pt
     detector_threads: int  # CPU threads of the detector: the rest stay free for the control loop
 
 
@@ -56,5 +57,6 @@ def from_config(cfg: CellConfig) -> ServiceSettings:
         camera_calibration=_path(cam, "calibration", base, calibration.DEFAULT_CAMERA),
         handeye=_path(cam, "handeye", base, calibration.DEFAULT_HANDEYE),
         camera_device=device,
+        weights=_path(s, "weights", base) if s.has("weights") else None,
         detector_threads=s.integer("detector_threads") if s.has("detector_threads") else 1,
     )
