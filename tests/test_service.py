@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -282,3 +283,15 @@ def test_notifier_reaches_abstract_and_path_sockets(tmp_path):
         assert not Notifier("").send(READY="1")  # not under systemd: nothing to tell
     finally:
         listener.close()
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="needs systemd-analyze")
+def test_the_units_verify(tmp_path):
+    # verify wants ExecStart to exist: the venv's python is /opt/cuttage's on the Jetson, this one here.
+    unit = (ROOT / "systemd" / "cuttage.service").read_text()
+    assert "/opt/cuttage/.venv/bin/python " in unit
+    (tmp_path / "cuttage.service").write_text(unit.replace("/opt/cuttage/.venv/bin/python", sys.executable))
+    shutil.copy(ROOT / "systemd" / "cuttage-can0.service", tmp_path)
+    r = subprocess.run(["systemd-analyze", "verify", str(tmp_path / "cuttage.service"),
+                        str(tmp_path / "cuttage-can0.service")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stderr == "", r.stderr
