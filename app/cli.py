@@ -206,10 +206,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     from app.cell import report
     from app.sim import cell as sim_cell
+    from calib.check import verify
 
     cfg = _load_config(args.config)
     if args.cuttings < 1:
         raise UsageError("app run: --cuttings must be at least 1")
+    verdict = verify()
+    if not verdict.ok:
+        raise UsageError(f"app run: calibration refused: {'; '.join(verdict.reasons)}")
     detector = open_detector(args.weights)
     sc = sim_cell.SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered)
     rep = sim_cell.run(cfg, detector, sc, Path(args.workdir))
@@ -276,6 +280,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--weights", help=f"detector weights (default {DEFAULT_WEIGHTS})")
     s.add_argument("--workdir", default="out/sim", help="tray book and other state of the simulated cell")
     s.set_defaults(func=cmd_run)
+
+    from app.service import commands as service_commands
+
+    service_commands.register(sub)  # serve, ctl, config
     return p
 
 
