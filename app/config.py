@@ -75,6 +75,7 @@ class InsertionConfig:
     inclination: float
     inclination_range: tuple[float, float]
     grip_to_stem_end: float
+    push_stroke: float  # m the push cylinder drives the jaws along the stem, from the arm's insertion pose
 
 
 @dataclass(frozen=True)
@@ -242,6 +243,7 @@ def parse(table: dict[str, Any], path: Path | str = "<memory>") -> CellConfig:
             inclination=math.radians(inclination),
             inclination_range=(math.radians(incl[0]), math.radians(incl[1])),
             grip_to_stem_end=ins.number("grip_to_stem_end", positive=True),
+            push_stroke=ins.number("push_stroke", nonneg=True),
         ),
     )
 

@@ -32,9 +32,10 @@ def grasp_pose(yaw: float, xyz: np.ndarray) -> np.ndarray:
 
 def insertion_pose(cfg: CellConfig, cell_xyz: np.ndarray, inclination: float | None = None,
                    lift: float = 0.0) -> np.ndarray:
-    """T_base_tool with the cut end `depth` below the surface at the cell centre, the stem at `inclination`
-    to the surface (default from the config), the cut end towards the arm; `lift` backs the tool off along
-    the stem (the pre-insertion pose).
+    """T_base_tool where the arm stops to stick a cutting: with the push cylinder extended by its stroke the cut
+    end goes `depth` below the surface at the cell centre, the stem at `inclination` to the surface (default
+    from the config), the cut end towards the arm; `lift` backs the tool off further along the stem (the
+    pre-insertion pose).
 
     The tool approaches horizontally, pointing away from the arm's base, so the wrist trails behind the
     cutting and the tray stays clear of the forearm.
@@ -53,7 +54,7 @@ def insertion_pose(cfg: CellConfig, cell_xyz: np.ndarray, inclination: float | N
     stem_end = np.asarray(cell_xyz, dtype=float) + down * (ins.depth / math.sin(alpha))
     out = np.eye(4)
     out[:3, :3] = r
-    out[:3, 3] = stem_end - down * (ins.grip_to_stem_end + lift)
+    out[:3, 3] = stem_end - down * (ins.grip_to_stem_end + ins.push_stroke + lift)
     return out
 
 

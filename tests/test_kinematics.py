@@ -154,7 +154,7 @@ def test_insertion_pose_puts_the_cut_end_at_depth_and_angle(cfg):
     alpha = math.radians(70)
     pose = layout.insertion_pose(cfg, cell, alpha)
     stem = -pose[:3, 1]
-    end = pose[:3, 3] + stem * cfg.insertion.grip_to_stem_end
+    end = pose[:3, 3] + stem * (cfg.insertion.grip_to_stem_end + cfg.insertion.push_stroke)
     assert end[2] == pytest.approx(cell[2] - cfg.insertion.depth)
     assert math.degrees(math.asin(-stem[2])) == pytest.approx(70)
 

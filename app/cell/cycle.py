@@ -29,6 +29,7 @@ from app.kinematics.fk import fk
 from app.kinematics.model import ArmModel
 from app.perception.tracker import TrackState
 from app.planning import planner
+from app.planning.collision import CellGeometry, Collision
 from app.planning.trajectory import JointTrajectory
 from app.record.sink import NullSink, Sink
 
@@ -93,6 +94,7 @@ class CuttingRecord:
     stem_length: float = math.nan
     outcome: str = ""
     plan_s: list[float] = field(default_factory=list)
+    inclination: float = math.nan  # rad, as planned for the cell
     lower_bound_s: float = math.nan
 
 
@@ -108,15 +110,18 @@ def rest_to_rest_time(a: np.ndarray, b: np.ndarray, vmax: np.ndarray, amax: np.n
 
 class Cycle:
     def __init__(self, cfg: CellConfig, model: ArmModel, arm: Arm, tracks: Tracks, book: TrayBook,
-                 cc: CycleConfig | None = None, sink: Sink | None = None) -> None:
+                 cc: CycleConfig | None = None, sink: Sink | None = None,
+                 geometry: CellGeometry | None = None) -> None:
         self.cfg, self.model, self.arm, self.tracker, self.book = cfg, model, arm, tracks, book
         self.cc = cc or CycleConfig()
+        self.geometry = geometry or CellGeometry(cfg, model)
         self.sink = sink or NullSink()
         self._now = 0.0
         self._state = IDLE
         self.phase = "none"
         self.records: list[CuttingRecord] = []
         self._cells = layout.tray_cells(cfg)
+        self._alpha = self._inclinations()
         self._deadline = 0.0
         self._next: tuple | None = None  # (track, traj, grasp pose, q_grasp, plan_s, stem_length)
         self._cur: CuttingRecord | None = None
@@ -140,8 +145,15 @@ class Cycle:
     # Operator commands.
     def start(self, now: float) -> None:
         if self.state == IDLE:
+            try:
+                home = self._plan_to(self.arm.joints(), self.model.home)
+            except (Collision, ValueError) as e:
+                self._state = FAULT
+                self.sink.state(now, FAULT, f"no clear way home: {e}")
+                log.error("fault: no clear way home: %s", e)
+                return
             self.state, self.phase = HOMING, "homing"
-            self._go(self._plan_to(self.arm.joints(), self.model.home), now)
+            self._go(home, now)
             self.arm.set_valve("belt", True)
             log.info("start: homing")
 
@@ -169,15 +181,51 @@ class Cycle:
         self.book.replace_tray()
         log.info("tray replaced: tray %d", self.book.tray_id)
 
+    def _inclinations(self) -> list[float]:
+        """Per tray cell, the steepest inclination (the configured one first, then 5° less at a time, not
+        below 5° inside the accepted range) whose insertion and pre-insertion poses are reachable and clear
+        of the tray: over the far cells the forearm would reach down into the tray at 90°."""
+        ins = self.cfg.insertion
+        lo = ins.inclination_range[0] + math.radians(5)
+        out = []
+        for i, cell in enumerate(self._cells):
+            alpha = ins.inclination
+            while True:
+                try:
+                    q = self.model.home
+                    for lift in (self.cc.approach, 0.0):
+                        q = self._q(layout.insertion_pose(self.cfg, cell, alpha, lift), q)
+                        if self.geometry.contact(q):
+                            raise Collision(*self.geometry.contact(q), 0.0, q)
+                    break
+                except (ik.Unreachable, ik.OutOfLimits, Collision) as e:
+                    if alpha - math.radians(5) < lo - 1e-9:
+                        raise ValueError(f"tray cell {i}: no inclination in the accepted range reaches it clear "
+                                         f"of the tray ({e})") from None
+                    alpha -= math.radians(5)
+            out.append(alpha)
+        return out
+
     # Planning.
     def _plan(self, waypoints: np.ndarray) -> tuple[JointTrajectory, float]:
-        try:
-            p = planner.plan(self.model, waypoints, self.cc.method)
-        except planner.OutOfRange as e:
-            # The 3-5-3 overshoots a joint's range here; ruckig keeps positions inside by construction.
-            log.info("%s: %s; planning with ruckig", self.cc.method, e)
-            p = planner.plan(self.model, waypoints, "ruckig")
-        return p.trajectory, p.compute_s
+        """A trajectory through the waypoints that is clear of the cell (Collision where none is found)."""
+        methods = [self.cc.method] + [m for m in ("ruckig", "pso") if m != self.cc.method]
+        total, err = 0.0, None
+        for m in methods:
+            try:
+                p = planner.plan(self.model, waypoints, m)
+            except planner.OutOfRange as e:
+                # The 3-5-3 overshoots a joint's range here; ruckig keeps positions inside by construction.
+                log.info("%s: %s", m, e)
+                continue
+            total += p.compute_s
+            try:
+                self.geometry.check(p.trajectory)
+                return p.trajectory, total
+            except Collision as e:
+                log.info("%s: %s", m, e)
+                err = e
+        raise err or ValueError("no planner reached the waypoints")
 
     def _plan_to(self, a: np.ndarray, b: np.ndarray) -> JointTrajectory:
         w = np.array([a, a + (b - a) / 3, a + 2 * (b - a) / 3, b])
@@ -331,16 +379,29 @@ class Cycle:
             self.phase = "released"
             return
         c = self.cc
-        cell_xyz = self._cells[rec.cell]
-        lift_pose = fk(self.model, q)
-        lift_pose[:3, 3] += np.array([0.0, 0.0, c.lift])
-        ins = _insertion_pose(self.cfg, cell_xyz, rec.stem_length, 0.0)
-        above = _insertion_pose(self.cfg, cell_xyz, rec.stem_length, c.approach)
-        q_l = self._q(lift_pose, q)
-        q_a = self._q(above, q_l)
-        q_i = self._q(ins, q_a)
-        traj, ps = self._plan(np.array([q, q_l, q_a, q_i]))
+        cell_xyz, alpha = self._cells[rec.cell], self._alpha[rec.cell]
+        ins = _insertion_pose(self.cfg, cell_xyz, rec.stem_length, alpha, 0.0)
+        q_i = None
+        for clear in (1.0, 2.0, 3.0):  # higher via points when the direct ones would touch the cell
+            lift_pose = fk(self.model, q)
+            lift_pose[:3, 3] += np.array([0.0, 0.0, c.lift * clear])
+            above = _insertion_pose(self.cfg, cell_xyz, rec.stem_length, alpha, c.approach * clear)
+            try:
+                q_l = self._q(lift_pose, q)
+                q_a = self._q(above, q_l)
+                q_i = self._q(ins, q_a)
+                traj, ps = self._plan(np.array([q, q_l, q_a, q_i]))
+                break
+            except (Collision, ik.Unreachable, ik.OutOfLimits) as e:
+                log.info("transfer to cell %d: %s", rec.cell, e)
+                q_i = None
+        if q_i is None:
+            self._state = FAULT
+            self.sink.state(now, FAULT, f"no collision-free transfer to tray cell {rec.cell}")
+            log.error("fault: no collision-free transfer to tray cell %d", rec.cell)
+            return
         rec.plan_s.append(ps)
+        rec.inclination = alpha
         rec.lower_bound_s = (rest_to_rest_time(self._cur_lb_from, q, self.model.max_velocity,
                                                self.model.max_acceleration)
                              + rest_to_rest_time(q, q_i, self.model.max_velocity, self.model.max_acceleration)
@@ -368,8 +429,9 @@ class Cycle:
         self._cur, self._cur_cell = None, None
 
 
-def _insertion_pose(cfg: CellConfig, cell_xyz: np.ndarray, stem_length: float, lift: float) -> np.ndarray:
-    """The config's insertion pose with this cutting's own petiole → cut-end length."""
+def _insertion_pose(cfg: CellConfig, cell_xyz: np.ndarray, stem_length: float, alpha: float,
+                    lift: float) -> np.ndarray:
+    """The config's insertion pose at inclination alpha with this cutting's own petiole → cut-end length."""
     c = replace(cfg, insertion=replace(cfg.insertion, grip_to_stem_end=stem_length))
-    return layout.insertion_pose(c, cell_xyz, lift=lift)
+    return layout.insertion_pose(c, cell_xyz, alpha, lift=lift)
 

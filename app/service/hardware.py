@@ -29,6 +29,7 @@ from app.perception.letmc520 import LeTMC520, Registration
 from app.perception.localize import Localizer, LocalizerConfig
 from app.perception.source import CameraError, FrameSource
 from app.perception.tracker import Tracker, TrackerConfig
+from app.planning.collision import CellGeometry
 from app.planning.trajectory import JointTrajectory
 from app.record.sink import Sink
 from app.service.settings import ServiceSettings
@@ -171,7 +172,8 @@ class HardwareCell:
         self.tracker = Tracker(TrackerConfig(belt_speed_prior=cfg.belt.speed))
         localizer = Localizer(source.camera, he.T_base_camera, LocalizerConfig(cfg.belt.height))
         self.book = TrayBook.open(settings.data_dir / "traybook.json", cfg.tray.rows * cfg.tray.cols)
-        self.cycle = Cycle(cfg, model, LoopArm(self.loop), self.tracker, self.book, CycleConfig(), sink=sink)
+        self.cycle = Cycle(cfg, model, LoopArm(self.loop), self.tracker, self.book, CycleConfig(), sink=sink,
+                           geometry=CellGeometry(cfg, model, he.T_base_camera))
         self.cycle.model_period = self.period
         self.perception = Perception(source, detector, localizer, sink)
         self.perception.start()

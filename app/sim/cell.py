@@ -25,6 +25,7 @@ from app.kinematics.fk import fk
 from app.kinematics.model import ArmModel
 from app.perception.localize import Localizer, LocalizerConfig
 from app.perception.tracker import Tracker, TrackerConfig
+from app.planning.collision import CellGeometry
 from app.planning.trajectory import JointTrajectory
 from app.record.sink import NullSink, Sink
 from app.sim import render, truth
@@ -154,7 +155,8 @@ class SimCell:
         if fresh and book_path.exists():
             book_path.unlink()
         self.book = TrayBook.open(book_path, cfg.tray.rows * cfg.tray.cols)
-        self.cycle = Cycle(cfg, self.model, self.arm, self.tracker, self.book, CycleConfig(), sink=self.sink)
+        self.cycle = Cycle(cfg, self.model, self.arm, self.tracker, self.book, CycleConfig(), sink=self.sink,
+                           geometry=CellGeometry(cfg, self.model, self.T_base_camera))
         self.period = self.arm.rig.settings.period  # the twin's time steps are the control loop's cycles
         self._next_frame = 0.0
         self._pending: list = []

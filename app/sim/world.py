@@ -139,8 +139,9 @@ class World:
         ins = self.cfg.insertion
         c = held.placed.cutting
         down = -tool[:3, 1]  # along the stem towards the cut end
-        # The jaws hold `along` above the petiole; the cut end lies petiole_u + along further down.
-        end = tool[:3, 3] + down * (c.petiole_u + held.along)
+        # The jaws hold `along` above the petiole; the cut end lies petiole_u + along further down, and the push
+        # cylinder drives jaws and cutting its stroke further along the tool's stem axis.
+        end = tool[:3, 3] + down * (c.petiole_u + held.along + ins.push_stroke)
         surface = self.cfg.tray.origin[2]
         depth = float(surface - end[2] + self.rng.normal(0, self.wc.medium_sigma))
         incl = float(math.asin(np.clip(-down[2], -1, 1)) + self.rng.normal(0, self.wc.incline_sigma))
