@@ -205,6 +205,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from app.cell import report
+    from app.record import commands as record_commands
     from app.sim import cell as sim_cell
 
     cfg = _load_config(args.config)
@@ -212,12 +213,42 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError("app run: --cuttings must be at least 1")
     detector = open_detector(args.weights)
     sc = sim_cell.SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered)
-    rep = sim_cell.run(cfg, detector, sc, Path(args.workdir))
+    sink = _recording(lambda: record_commands.run_sink(cfg, args.record, args.weights or str(DEFAULT_WEIGHTS)))
+    try:
+        rep = sim_cell.run(cfg, detector, sc, Path(args.workdir), sink=sink)
+    finally:
+        if sink is not None:
+            sink.close()
     print(report.table(rep, "disordered" if args.disordered else "ordered"))
     if args.report:
         with open(args.report, "w", encoding="utf-8") as f:
             json.dump(rep, f, indent=1)
     return 0
+
+
+def _recording(call):
+    """A recording command's call, its RecordingError as a usage error (one line, exit code 2)."""
+    from app.record.reader import RecordingError
+
+    try:
+        return call()
+    except RecordingError as e:
+        raise UsageError(f"app: {e}") from None
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from app.record import commands
+
+    return _recording(lambda: commands.info(args.file, args.json))
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from app.record import commands, reader
+
+    _recording(lambda: reader.Recording.open(args.file))
+    detector = open_detector(args.weights)
+    return _recording(lambda: commands.replay(args.file, detector, args.weights or str(DEFAULT_WEIGHTS),
+                                              args.report, args.fast))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -275,7 +306,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--report", metavar="FILE.json")
     s.add_argument("--weights", help=f"detector weights (default {DEFAULT_WEIGHTS})")
     s.add_argument("--workdir", default="out/sim", help="tray book and other state of the simulated cell")
+    s.add_argument("--record", metavar="FILE.mcap", help="record to this file (default: [recording] directory)")
     s.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("record", help="recordings (MCAP)")
+    rs = s.add_subparsers(dest="record_cmd", required=True, parser_class=_Parser)
+    i = rs.add_parser("info", help="topics, counts, time span, whether the file was closed cleanly")
+    i.add_argument("file")
+    i.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_record)
+
+    s = sub.add_parser("replay", help="a recording's frames through the detector, localiser, tracker and "
+                                      "target choice again: what changed")
+    s.add_argument("file", metavar="FILE.mcap")
+    s.add_argument("--weights", help=f"detector weights (default {DEFAULT_WEIGHTS})")
+    s.add_argument("--report", metavar="FILE.json")
+    s.add_argument("--fast", action="store_true", help="as fast as possible, not at the recorded pace")
+    s.set_defaults(func=cmd_replay)
     return p
 
 

@@ -186,9 +186,10 @@ class Cycle:
     def _q(self, pose: np.ndarray, near: np.ndarray) -> np.ndarray:
         return ik.ik(self.model, pose, current=near)
 
-    def _choose(self, now: float, q_from: np.ndarray, t_leave: float) -> tuple | None:
+    def choose(self, now: float, q_from: np.ndarray, t_leave: float) -> tuple | None:
         """The next target and its approach trajectory, leaving q_from at t_leave: the first confirmed,
-        certain, reachable track whose intercept lies in the pick zone."""
+        certain, reachable track whose intercept lies in the pick zone. A function of the tracks, q_from
+        and t_leave only, so a replay asks it again with the recorded ones."""
         bx, by, bh = self.cfg.belt.pick_x, self.cfg.belt.pick_y, self.cfg.belt.height
         cands = [t for t in self.tracker.tracks()
                  if t.confirmed and t.ident not in self._taken and math.isfinite(t.yaw)]
@@ -224,7 +225,7 @@ class Cycle:
                     total_plan += ps
                     arrive = t_leave + traj.duration
                 length = t.stem_length if math.isfinite(t.stem_length) else self.cfg.insertion.grip_to_stem_end
-                return (t, traj, grasp, q_g, total_plan, length, xyz, t_leave)
+                return (t, traj, grasp, q_g, total_plan, length, xyz, q_from, t_leave)
             except (ValueError, ik.Unreachable, ik.OutOfLimits) as e:
                 log.debug("track %d refused: %s", t.ident, e)
                 continue
@@ -292,7 +293,7 @@ class Cycle:
         if nxt is not None and abs(nxt[-1] - now) > 0.5 * self.model_period:
             nxt = None  # planned for another start time: the cutting will not be where that plan goes
         if nxt is None and now >= self._retry_at:
-            nxt = self._choose(now, q_from, now)
+            nxt = self.choose(now, q_from, now)
             # Tracks change only with frames: look again a little later, not every control period.
             self._retry_at = now + 0.1
         if nxt is None:
@@ -300,7 +301,7 @@ class Cycle:
             self.phase = "wait"
             return
         self.waiting = ""
-        t, traj, grasp, q_g, ps, length, xyz, _ = nxt
+        t, traj, grasp, q_g, ps, length, xyz, q_chosen, t_leave = nxt
         try:
             cell = self.book.reserve()
         except TrayFull:
@@ -314,7 +315,9 @@ class Cycle:
         self._go(traj, now)
         self.phase = "approach"
         self.sink.target(now, {"track": t.ident, "cell": cell, "xyz": xyz.tolist(), "yaw": float(t.yaw),
-                               "arrive_s": now + traj.duration, "stem_length": length})
+                               "arrive_s": now + traj.duration, "stem_length": length,
+                               # what the choice was made from, for a replay to ask it again
+                               "leave_s": t_leave, "q_from": q_chosen.tolist(), "tracks_stamp": t.stamp})
 
     def _grasped(self, now: float) -> None:
         rec = self._cur
@@ -346,7 +349,7 @@ class Cycle:
         self._go(traj, now)
         self.phase = "transfer"
         # While the cutting travels: the next target, planned from the insertion pose onwards.
-        self._next = self._choose(now, q_i, now + traj.duration + c.push_s + c.open_s)
+        self._next = self.choose(now, q_i, now + traj.duration + c.push_s + c.open_s)
 
     def _finish(self, now: float) -> None:
         rec = self._cur

@@ -1,0 +1,103 @@
+"""python -m app bench record: what recording costs the perception thread.
+
+Rendered frames (rendered beforehand: the renderer is the twin, not the cell) go through the perception
+thread's work, the sink calls included: frame → detector → localiser → tracker, at the camera's rate.
+Blocks of frames alternate between no recording and the MCAP recorder (writing to a temporary file), so
+both see the same machine load. Keys: frame_ms_without, frame_ms_with (medians per frame), ratio
+(with / without), frames, frames_dropped, colour, encode_ms (the recorder thread's colour encoding of
+one frame, median), bytes_per_frame (of the file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from app import calibration, config
+from app.perception.localize import Localizer, LocalizerConfig
+from app.perception.tracker import Tracker, TrackerConfig
+from app.record.recorder import Recorder, RecordingSettings
+from app.record.sink import NullSink
+from app.sim import render
+from app.sim.world import World, WorldConfig
+
+
+def main(argv: list[str], config_path: str | None = None) -> int:
+    p = argparse.ArgumentParser(prog="app bench record")
+    p.add_argument("--frames", type=int, default=40, help="per mode")
+    p.add_argument("--block", type=int, default=5, help="frames per block before switching mode")
+    p.add_argument("--rate", type=float, default=5.0, help="camera frame rate (Hz), the sim cell's")
+    p.add_argument("--colour", choices=("png", "jpeg"), default="png")
+    p.add_argument("--weights", default=None)
+    p.add_argument("--seed", type=int, default=1)
+    args = p.parse_args(argv)
+    from app.cli import open_detector
+
+    cfg = config.load(config_path)
+    det = open_detector(args.weights)
+    cam = calibration.load_camera()
+    T = calibration.load_handeye().T_base_camera
+    world = World(cfg, WorldConfig(belt_speed=cfg.belt.speed, feed_x=-0.40), np.random.default_rng(args.seed))
+    world.prefill(0.40)
+    world.feed(1000)
+    rend = render.Renderer(cam, T, cfg.belt.height, seed=args.seed)
+    rng = np.random.default_rng(args.seed + 1)
+    n = 2 * args.frames
+    frames = []
+    for k in range(n):
+        t = k / args.rate
+        world.advance(t)
+        frames.append(rend.render(world.truth(), rng, stamp=t, seq=k, belt_offset=world.wc.belt_speed * t)[0])
+    loc = Localizer(cam, T, LocalizerConfig(cfg.belt.height))
+    tracker = Tracker(TrackerConfig(belt_speed_prior=cfg.belt.speed))
+    times: dict[bool, list[float]] = {False: [], True: []}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bench.mcap"
+        rec = Recorder(path, camera=cam, T_base_camera=T, settings=RecordingSettings(colour=args.colour))
+        null = NullSink()
+        period = 1.0 / args.rate
+        next_t = time.monotonic()
+        for k, frame in enumerate(frames):
+            recording = (k // args.block) % 2 == 1
+            sink = rec if recording else null
+            next_t += period
+            t0 = time.perf_counter()
+            sink.frame(frame)
+            dets = det.detect(frame.rgb)
+            obs = loc.observe(dets, frame.depth, frame.stamp)
+            tracks = tracker.update(obs, frame.stamp)
+            sink.detections(frame.stamp, frame.seq, dets)
+            sink.observations(frame.stamp, obs)
+            sink.tracks(frame.stamp, tracks)
+            times[recording].append((time.perf_counter() - t0) * 1e3)
+            time.sleep(max(0.0, next_t - time.monotonic()))  # the camera's pace: the next frame is not yet there
+        rec.close()
+        size = path.stat().st_size
+    enc = []
+    for frame in frames[:10]:
+        bgr = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR)
+        t0 = time.perf_counter()
+        if args.colour == "png":
+            cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, RecordingSettings().png_level])
+        else:
+            cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, RecordingSettings().jpeg_quality])
+        enc.append((time.perf_counter() - t0) * 1e3)
+    without, with_ = statistics.median(times[False]), statistics.median(times[True])
+    print(json.dumps({
+        "frame_ms_without": without,
+        "frame_ms_with": with_,
+        "ratio": with_ / without,
+        "frames": len(times[True]),
+        "frames_dropped": rec.frames_dropped,
+        "colour": args.colour,
+        "encode_ms": statistics.median(enc),
+        "bytes_per_frame": size / max(rec.frames_written, 1),
+    }))
+    return 0

@@ -1,0 +1,54 @@
+"""The command line's recording commands: `record info`, `replay`, and the recorder of `run`."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+from app import calibration
+from app.config import CellConfig, ConfigError
+from app.record import reader
+from app.record.reader import RecordingError
+
+
+def info(path: str, as_json: bool) -> int:
+    """Print what a file holds; 0 when it was closed cleanly, 1 when it was cut short."""
+    d = reader.info(path)
+    print(json.dumps(d) if as_json else reader.format_info(d))
+    return 0 if d["closed_cleanly"] else 1
+
+
+def replay(path: str, detector, weights: str, report_path: str | None, fast: bool) -> int:
+    from app.record import replay as rp
+    from app.record.recorder import sha256
+
+    rep = rp.replay(path, detector, sha256(weights), fast=fast, progress=True)
+    print(rp.format_report(rep))
+    if report_path:
+        with open(report_path, "w", encoding="utf-8") as f:
+            json.dump(rep, f, indent=1)
+    return 0
+
+
+def run_sink(cfg: CellConfig, record: str | None, weights: str):
+    """The recorder for `run`: to `record` where given, else to the configured directory (a file per
+    start), else None (no recording)."""
+    from app.record.recorder import RecordingSettings, for_cell
+
+    try:
+        settings = RecordingSettings.from_config(cfg)
+    except ConfigError as e:
+        raise RecordingError(str(e)) from None
+    if record:
+        path = Path(record)
+    elif settings.directory:
+        path = Path(settings.directory) / time.strftime("cell-%Y%m%d-%H%M%S.mcap")
+    else:
+        return None
+    if path.suffix != ".mcap":
+        raise RecordingError(f"{path}: a recording's name ends in .mcap")
+    rec = for_cell(path, cfg, weights, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE, settings)
+    print(f"recording to {path}", file=sys.stderr)
+    return rec

@@ -1,0 +1,325 @@
+"""Offline replay: a recording's frames, with its calibration and cell configuration, through the
+detector, localiser and tracker again, and the recorded target choices asked again of the cycle's own
+choice (with the recorded joints and times); what changed against the recording.
+
+ReplaySource is the FrameSource of a recording. `replay` gives a report that depends only on the file and
+the weights (the wall times are kept apart, in `timing`).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from google.protobuf.message import DecodeError
+
+from app import calibration, config
+from app.calibration import CameraInfo
+from app.perception.frame import Frame
+from app.perception.localize import Localizer, LocalizerConfig
+from app.perception.tracker import Tracker, TrackerConfig
+from app.record import topics
+from app.record.reader import Recorded, Recording, RecordingError
+
+IOU_SAME = 0.5  # a replayed and a recorded box of one class overlapping this much are the same object
+
+
+def _camera(msg: CameraCalibration) -> CameraInfo:
+    return CameraInfo(int(msg.width), int(msg.height), np.array(msg.K, dtype=float).reshape(3, 3),
+                      np.array(msg.D, dtype=float), "recorded")
+
+
+def _decode_frame(path: Path, colour: Recorded, depth: Recorded) -> Frame:
+    try:
+        c, d = CompressedImage.FromString(colour.data), RawImage.FromString(depth.data)
+    except DecodeError:
+        raise RecordingError(f"{path}: frame {colour.sequence}: not a foxglove image message") from None
+    bgr = cv2.imdecode(np.frombuffer(c.data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise RecordingError(f"{path}: frame {colour.sequence}: the {c.format or 'colour'} image does not decode")
+    if d.encoding != "16UC1" or d.step < 2 * d.width or len(d.data) < d.step * d.height:
+        raise RecordingError(f"{path}: frame {depth.sequence}: depth is not a 16UC1 image of its stated size")
+    depth_mm = np.frombuffer(d.data, dtype="<u2", count=d.step // 2 * d.height).reshape(d.height, d.step // 2)
+    return Frame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.ascontiguousarray(depth_mm[:, : d.width]),
+                 colour.stamp, colour.sequence)
+
+
+class ReplaySource:
+    """The frames of a recording in the order they were recorded (colour and depth paired by sequence);
+    None at the end of the file or where it was cut. `camera` is the recorded calibration."""
+
+    def __init__(self, path: Path | str) -> None:
+        self.recording = Recording.open(path)
+        self.camera: CameraInfo | None = None
+        for m in self.recording.messages([topics.CALIBRATION]):
+            self.camera = _camera(CameraCalibration.FromString(m.data))
+            break
+        if self.camera is None:
+            raise RecordingError(f"{self.recording.path}: no camera calibration ({topics.CALIBRATION})")
+        self._it = self.recording.messages([topics.COLOUR, topics.DEPTH])
+        self._pending: dict[tuple[str, int], Recorded] = {}
+
+    def read(self, timeout: float = 1.0) -> Frame | None:
+        for m in self._it:
+            other = topics.DEPTH if m.topic == topics.COLOUR else topics.COLOUR
+            mate = self._pending.pop((other, m.sequence), None)
+            if mate is None:
+                self._pending[(m.topic, m.sequence)] = m
+                continue
+            colour, depth = (m, mate) if m.topic == topics.COLOUR else (mate, m)
+            return _decode_frame(self.recording.path, colour, depth)
+        return None
+
+    def close(self) -> None:
+        self._it.close()
+
+
+@dataclass
+class _Context:
+    cfg: config.CellConfig
+    camera: CameraInfo
+    T_base_camera: np.ndarray
+    detections: dict[int, list[dict]] = field(default_factory=dict)
+    targets: list[dict] = field(default_factory=list)
+    cuttings: list[dict] = field(default_factory=list)
+    frames: int = 0
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+def _context(rec: Recording) -> _Context:
+    """Everything but the images: configuration, calibration, what the cell detected and chose."""
+    cam, T = None, None
+    dets: dict[int, list[dict]] = {}
+    targets, cuttings, stats, frames = [], [], {}, 0
+    for m in rec.messages():
+        if m.topic == topics.COLOUR:
+            frames += 1
+        elif m.topic == topics.CALIBRATION and cam is None:
+            cam = _camera(CameraCalibration.FromString(m.data))
+        elif m.topic == topics.TF and T is None:
+            tf = FrameTransform.FromString(m.data)
+            if (tf.parent_frame_id, tf.child_frame_id) == (topics.BASE_FRAME, topics.CAMERA_FRAME):
+                T = np.eye(4)
+                r = tf.rotation
+                T[:3, :3] = calibration.quat_to_matrix(np.array([r.x, r.y, r.z, r.w]))
+                T[:3, 3] = [tf.translation.x, tf.translation.y, tf.translation.z]
+        elif m.topic == topics.DETECTIONS:
+            d = m.json()
+            dets[int(d["seq"])] = d["detections"]
+        elif m.topic == topics.TARGET:
+            targets.append(m.json())
+        elif m.topic == topics.CUTTING:
+            cuttings.append(m.json())
+        elif m.topic == topics.STATS:
+            stats = m.json()
+    if frames == 0:
+        seen = ", ".join(sorted({c.topic for c in rec.channels.values()})) or "none"
+        raise RecordingError(f"{rec.path}: no camera frames ({topics.COLOUR}) to replay; its topics: {seen}")
+    if "cell.toml" not in rec.attachments:
+        raise RecordingError(f"{rec.path}: no cell configuration attached (cell.toml)")
+    with tempfile.TemporaryDirectory() as tmp:
+        files = {}
+        for name in ("cell.toml", "camera.yaml", "handeye.yaml"):
+            if name in rec.attachments:
+                files[name] = Path(tmp) / name
+                files[name].write_bytes(rec.attachments[name])
+        try:
+            cfg = config.load(files["cell.toml"])
+            # The files the cell read, where attached: bit for bit what it computed with.
+            if "camera.yaml" in files:
+                cam = calibration.load_camera(files["camera.yaml"])
+            if "handeye.yaml" in files:
+                T = calibration.load_handeye(files["handeye.yaml"]).T_base_camera
+        except (config.ConfigError, calibration.CalibrationError) as e:
+            raise RecordingError(f"{rec.path}: recorded {str(e).replace(tmp + '/', '')}") from None
+    if cam is None or T is None:
+        raise RecordingError(f"{rec.path}: no camera calibration or camera pose recorded")
+    return _Context(cfg, cam, T, dets, targets, cuttings, frames, stats)
+
+
+class _Untaken:
+    """The tracker as the cycle saw it when it chose: tracks already targeted are no candidates."""
+
+    def __init__(self, tracker: Tracker, taken: set[int]) -> None:
+        self.tracker, self.taken = tracker, taken
+
+    def tracks(self) -> list:
+        return [t for t in self.tracker.tracks() if t.ident not in self.taken]
+
+    def predict(self, ident: int, stamp: float):
+        return self.tracker.predict(ident, stamp)
+
+
+def _iou(a: list[float], b: list[float]) -> float:
+    w = min(a[2], b[2]) - max(a[0], b[0])
+    h = min(a[3], b[3]) - max(a[1], b[1])
+    inter = max(w, 0.0) * max(h, 0.0)
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def compare_detections(recorded: list[dict], replayed: list[dict]) -> tuple[list[dict], list[dict], list[float]]:
+    """(gained, lost, grasp shifts in px of the pairs): boxes paired greedily by IoU within a class."""
+    pairs = sorted(((_iou(a["box"], b["box"]), i, j) for i, a in enumerate(recorded) for j, b in enumerate(replayed)
+                    if a["cls"] == b["cls"]), reverse=True)
+    used_r, used_n, shifts = set(), set(), []
+    for iou, i, j in pairs:
+        if iou < IOU_SAME or i in used_r or j in used_n:
+            continue
+        used_r.add(i)
+        used_n.add(j)
+        a, b = recorded[i]["grasp"], replayed[j]["grasp"]
+        shifts.append(math.hypot(a[0] - b[0], a[1] - b[1]))
+    gained = [d for j, d in enumerate(replayed) if j not in used_n]
+    lost = [d for i, d in enumerate(recorded) if i not in used_r]
+    return gained, lost, shifts
+
+
+def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, progress: bool = False) -> dict:
+    """Replay a recording through `detector` (weights with SHA-256 `weights_sha`). The report's keys
+    other than `timing` depend only on the file and the weights."""
+    from app.cell.cycle import Cycle
+    from app.kinematics.model import ArmModel
+    from app.record.sink import NullSink
+
+    rec = Recording.open(path)
+    ctx = _context(rec)
+    cfg = ctx.cfg
+    # The perception chain as the cell builds it, from the recorded configuration and calibration.
+    loc = Localizer(ctx.camera, ctx.T_base_camera, LocalizerConfig(cfg.belt.height))
+    tracker = Tracker(TrackerConfig(belt_speed_prior=cfg.belt.speed))
+    taken: set[int] = set()
+    # The choice needs neither an arm nor a tray book: tracks, joints and times only.
+    cycle = Cycle(cfg, ArmModel.from_config(cfg), None, _Untaken(tracker, taken), None, sink=NullSink())
+    pending = [t for t in ctx.targets if "q_from" in t and "leave_s" in t and "tracks_stamp" in t]
+    target_rows: list[dict] = []
+
+    def choose_due(stamp: float, inclusive: bool) -> None:
+        while pending and (pending[0]["tracks_stamp"] < stamp - 1e-9
+                           or (inclusive and pending[0]["tracks_stamp"] <= stamp + 1e-9)):
+            t = pending.pop(0)
+            got = cycle.choose(t["leave_s"], np.array(t["q_from"], dtype=float), t["leave_s"])
+            row = {"stamp": t["stamp"], "cell": t.get("cell"), "recorded_track": t["track"],
+                   "recorded_xyz": t["xyz"], "replayed_track": None, "replayed_xyz": None, "error_m": None}
+            if got is not None:
+                xyz = [float(v) for v in got[6]]
+                taken.add(got[0].ident)
+                row.update(replayed_track=got[0].ident, replayed_xyz=xyz,
+                           error_m=float(np.linalg.norm(np.array(xyz) - np.array(t["xyz"]))))
+            target_rows.append(row)
+
+    src = ReplaySource(path)
+    frames = compared = identical = n_rec = n_new = 0
+    gained_all = lost_all = 0
+    shifts_all: list[float] = []
+    differing: list[dict] = []
+    det_ms, chain_ms = [], []
+    t_wall0, stamp0 = time.monotonic(), None
+    try:
+        while (frame := src.read()) is not None:
+            frames += 1
+            if not fast:  # at the recorded pace
+                stamp0 = frame.stamp if stamp0 is None else stamp0
+                time.sleep(max(0.0, (frame.stamp - stamp0) - (time.monotonic() - t_wall0)))
+            choose_due(frame.stamp, inclusive=False)
+            t0 = time.perf_counter()
+            dets = detector.detect(frame.rgb)
+            t1 = time.perf_counter()
+            obs = loc.observe(dets, frame.depth, frame.stamp)
+            tracker.update(obs, frame.stamp)
+            t2 = time.perf_counter()
+            det_ms.append((t1 - t0) * 1e3)
+            chain_ms.append((t2 - t1) * 1e3)
+            choose_due(frame.stamp, inclusive=True)
+            new = [topics.detection_dict(d) for d in dets]
+            old = ctx.detections.get(frame.seq)
+            if old is not None:
+                compared += 1
+                n_rec, n_new = n_rec + len(old), n_new + len(new)
+                if old == new:
+                    identical += 1
+                else:
+                    gained, lost, shifts = compare_detections(old, new)
+                    gained_all, lost_all = gained_all + len(gained), lost_all + len(lost)
+                    shifts_all += shifts
+                    differing.append({"seq": frame.seq, "stamp": frame.stamp, "recorded": len(old),
+                                      "replayed": len(new), "gained": gained, "lost": lost})
+            if progress:
+                sys.stderr.write(f"\rreplay: frame {frames}/{ctx.frames}")
+        choose_due(math.inf, inclusive=True)
+    finally:
+        src.close()
+        if progress:
+            sys.stderr.write("\n")
+    errors = [r["error_m"] for r in target_rows if r["error_m"] is not None]
+    by_track = {r["recorded_track"]: r for r in target_rows}
+    missed = [{"track": c["track"], "cell": c.get("cell"), "outcome": c["outcome"],
+               "replayed_target_error_m": by_track.get(c["track"], {}).get("error_m")}
+              for c in ctx.cuttings if c.get("outcome") != "planted"]
+
+    def q(v: list[float], p: float) -> float | None:
+        return float(np.percentile(v, p)) if v else None
+
+    return {
+        "file": str(rec.path),
+        "weights": {"recorded": rec.metadata.get("detector", {}).get("sha256", ""), "replayed": weights_sha},
+        "colour_format": rec.metadata.get("recording", {}).get("colour_format", ""),
+        "frames": {"recorded": ctx.frames, "replayed": frames, "compared": compared, "identical": identical,
+                   "without_recorded_detections": frames - compared,
+                   "dropped_by_recorder": int(ctx.stats.get("frames_dropped", 0))},
+        "detections": {"recorded": n_rec, "replayed": n_new, "gained": gained_all, "lost": lost_all,
+                       "max_grasp_shift_px": max(shifts_all, default=0.0)},
+        "differing_frames": differing,
+        "targets": {"recorded": len(ctx.targets), "compared": len(target_rows),
+                    "same_track": sum(r["recorded_track"] == r["replayed_track"] for r in target_rows),
+                    "max_error_m": max(errors, default=None), "list": target_rows},
+        "cuttings": {"recorded": len(ctx.cuttings),
+                     "planted": sum(c.get("outcome") == "planted" for c in ctx.cuttings), "not_planted": missed},
+        "timing": {"detector_ms_median": q(det_ms, 50), "detector_ms_p95": q(det_ms, 95),
+                   "localize_track_ms_median": q(chain_ms, 50)},
+    }
+
+
+def format_report(r: dict) -> str:
+    f, d, t, tm = r["frames"], r["detections"], r["targets"], r["timing"]
+    same = r["weights"]["recorded"] == r["weights"]["replayed"]
+    lines = [f"replayed {f['replayed']} frames of {r['file']} with "
+             + ("the recorded weights" if same else "other weights than recorded")
+             + f" (colour recorded as {r['colour_format'] or 'unknown'})"]
+    if r["colour_format"] == "jpeg":
+        lines.append("  colour was recorded as JPEG (lossy): the detector now sees other pixels than it did")
+    lines.append(f"detections: {f['identical']}/{f['compared']} frames identical; {d['gained']} gained, "
+                 f"{d['lost']} lost ({d['recorded']} recorded, {d['replayed']} now); largest grasp shift "
+                 f"{d['max_grasp_shift_px']:.2f} px")
+    if f["without_recorded_detections"]:
+        lines.append(f"  {f['without_recorded_detections']} frames had no recorded detections (not yet processed "
+                     "when the recording ended)")
+    if f["dropped_by_recorder"]:
+        lines.append(f"  {f['dropped_by_recorder']} frames were dropped by the recorder: the tracker saw more "
+                     "than this replay")
+    if t["compared"]:
+        err = "n/a" if t["max_error_m"] is None else f"{1000 * t['max_error_m']:.6f} mm"
+        lines.append(f"targets: {t['same_track']}/{t['compared']} the same track, largest position difference {err}")
+    else:
+        lines.append(f"targets: {t['recorded']} recorded, none with what a replay needs to choose again")
+    c = r["cuttings"]
+    lines.append(f"cuttings: {c['planted']}/{c['recorded']} planted")
+    for m in c["not_planted"]:
+        e = m["replayed_target_error_m"]
+        lines.append(f"  track {m['track']} ({m['outcome']}): the replayed target is "
+                     + ("not chosen" if e is None else f"{1000 * e:.3f} mm from the recorded one"))
+    if tm["detector_ms_median"] is not None:
+        lines.append(f"per frame: detector {tm['detector_ms_median']:.1f} ms median ({tm['detector_ms_p95']:.1f} "
+                     f"p95), localiser + tracker {tm['localize_track_ms_median']:.2f} ms")
+    return "\n".join(lines)

@@ -1,0 +1,299 @@
+"""Recording to MCAP and replay: what the grower's engineer relies on when opening a recording."""
+
+import hashlib
+import io
+import json
+import time
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.records import Chunk
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import Writer as McapWriter
+from mcap_protobuf.decoder import DecoderFactory
+
+from app import calibration, cli, config
+from app.perception.detector import Detection
+from app.perception.frame import Frame
+from app.record import reader, replay, topics
+from app.record.recorder import Recorder, RecordingSettings, for_cell, sha256
+from app.sim import cell as sim_cell
+from app.sim import render
+from app.sim.world import World, WorldConfig
+
+
+class PixelKeyedDetector:
+    """Answers with the twin's truth for frames it has seen, keyed by the exact pixels: a replay gets the
+    same detections only if it hands over the very pixels the cell saw (and nothing for other pixels)."""
+
+    def __init__(self) -> None:
+        self.known: dict[bytes, list[Detection]] = {}
+        self.frames = 0
+
+    def watch(self, camera) -> None:
+        read = camera.read
+
+        def reading(timeout: float = 1.0):
+            frame = read(timeout)
+            dets = []
+            for t in camera.truths:
+                if t.petiole_visible > 0.3:
+                    for cls, name, box in ((0, "petiole", t.petiole_box), (1, "stem_end", t.stem_end_box)):
+                        x1, y1, x2, y2 = box
+                        dets.append(Detection(cls, name, 0.5 + t.petiole_visible / 4, box,
+                                              ((x1 + x2) / 2, (y1 + y2) / 2)))
+            self.known[self._key(frame.rgb)] = dets
+            self.frames += 1
+            return frame
+
+        camera.read = reading
+
+    @staticmethod
+    def _key(rgb: np.ndarray) -> bytes:
+        return hashlib.blake2b(np.ascontiguousarray(rgb).tobytes(), digest_size=16).digest()
+
+    def detect(self, rgb: np.ndarray) -> list[Detection]:
+        return list(self.known.get(self._key(rgb), []))
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return config.load()
+
+
+@pytest.fixture(scope="module")
+def sim_recording(cfg, tmp_path_factory):
+    """One cutting of the sim cell (real cycle, localiser, tracker, planner, control stack), recorded."""
+    tmp = tmp_path_factory.mktemp("rec")
+    path = tmp / "run.mcap"
+    det = PixelKeyedDetector()
+    rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
+    cell = sim_cell.SimCell(cfg, det, sim_cell.SimConfig(cuttings=1, seed=4), tmp / "work", sink=rec)
+    det.watch(cell.camera)
+    cell.cycle.start(0.0)
+    try:
+        while not cell.done():
+            cell.step()
+    finally:
+        cell.close()
+        rec.close()
+    return path, det
+
+
+def _file_messages(path):
+    return [(m.topic, m.log_time, m.sequence, m.data) for m in reader.Recording.open(path).messages()]
+
+
+def test_a_sim_recording_opens_with_foxglove_schemas_and_valid_crcs(sim_recording):
+    path, det = sim_recording
+    with open(path, "rb") as f:
+        r = make_reader(f, decoder_factories=[DecoderFactory()], validate_crcs=True)
+        summary = r.get_summary()
+        schemas = {s.name: s.encoding for s in summary.schemas.values()}
+        decoded = {}
+        for schema, channel, _, proto in r.iter_decoded_messages(
+                topics=[t for t in {c.topic for c in summary.channels.values()} if t not in topics.JSON_SCHEMAS]):
+            decoded[channel.topic] = (schema.name, proto)
+    for name, enc in schemas.items():
+        assert (enc, name.split(".")[0]) in (("protobuf", "foxglove"), ("jsonschema", "cuttage")), name
+    assert decoded[topics.COLOUR][0] == "foxglove.CompressedImage" and decoded[topics.COLOUR][1].format == "png"
+    assert decoded[topics.DEPTH][0] == "foxglove.RawImage" and decoded[topics.DEPTH][1].encoding == "16UC1"
+    for t, s in ((topics.ANNOTATIONS, "foxglove.ImageAnnotations"), (topics.CALIBRATION, "foxglove.CameraCalibration"),
+                 (topics.TF, "foxglove.FrameTransform"), (topics.LOG, "foxglove.Log"),
+                 (topics.JOINTS_ACTUAL, "foxglove.JointStates"), (topics.JOINTS_COMMAND, "foxglove.JointStates")):
+        assert decoded[t][0] == s
+    # The stream reader checks every chunk's CRC and the data section's.
+    with open(path, "rb") as f:
+        assert sum(1 for _ in StreamReader(f, validate_crcs=True).records) > 0
+    d = reader.info(path)
+    assert d["closed_cleanly"]
+    assert d["topics"][topics.CUTTING]["count"] == 1 and d["topics"][topics.TARGET]["count"] >= 1
+    assert {"cell.toml", "camera.yaml", "handeye.yaml"} <= set(d["attachments"])
+    assert d["metadata"]["detector"]["sha256"] == sha256(cli.DEFAULT_WEIGHTS)
+    assert d["recorder"] == {"frames_written": d["topics"][topics.COLOUR]["count"], "frames_dropped": 0,
+                             "joints_dropped": 0}
+    assert d["topics"][topics.COLOUR]["count"] == det.frames
+
+
+def test_a_cut_copy_gives_every_message_before_its_last_chunk(sim_recording, tmp_path):
+    path, _ = sim_recording
+    data = path.read_bytes()
+    full = _file_messages(path)
+    # Where each chunk ends, and how many messages are in it, from the intact file.
+    ends = []
+    with open(path, "rb") as f:
+        for rec in StreamReader(f, emit_chunks=True).records:
+            if isinstance(rec, Chunk):
+                ends.append((f.tell(), len([m for m in breakup_chunk(rec) if type(m).__name__ == "Message"])))
+    rng = np.random.default_rng(0)
+    for cut in [*rng.integers(9, len(data), 6), ends[len(ends) // 2][0] - 1, ends[len(ends) // 2][0]]:
+        part = tmp_path / "cut.mcap"
+        part.write_bytes(data[:cut])
+        got = _file_messages(part)
+        expected = sum(n for end, n in ends if end <= cut)
+        assert got == full[:len(got)] and len(got) >= expected
+        d = reader.info(part)
+        assert not d["closed_cleanly"] and d["stopped"]
+
+
+def test_info_says_whether_a_file_was_closed_cleanly(sim_recording, tmp_path, capsys):
+    path, _ = sim_recording
+    assert cli.main(["record", "info", str(path)]) == 0
+    assert "closed cleanly" in capsys.readouterr().out
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    assert cli.main(["record", "info", str(cut), "--json"]) == 1
+    d = json.loads(capsys.readouterr().out)
+    assert d["closed_cleanly"] is False and d["topics"][topics.COLOUR]["count"] > 0
+
+
+def test_replay_reproduces_the_recorded_detections_and_targets(sim_recording):
+    path, det = sim_recording
+    rep = replay.replay(path, det, sha256(cli.DEFAULT_WEIGHTS))
+    f = rep["frames"]
+    assert f["compared"] > 10 and f["identical"] == f["compared"]
+    assert rep["detections"]["gained"] == rep["detections"]["lost"] == 0
+    t = rep["targets"]
+    assert t["compared"] == t["recorded"] >= 1 and t["same_track"] == t["compared"]
+    assert t["max_error_m"] <= 1e-6
+    again = replay.replay(path, det, sha256(cli.DEFAULT_WEIGHTS))
+    rep.pop("timing"), again.pop("timing")
+    assert json.dumps(again) == json.dumps(rep)  # deterministic
+
+
+def test_replay_with_other_detections_says_what_changed(sim_recording):
+    path, det = sim_recording
+
+    class Fewer:  # another model: it misses every stem end
+        def detect(self, rgb):
+            return [d for d in det.detect(rgb) if d.cls == 0]
+
+    rep = replay.replay(path, Fewer(), "other")
+    assert rep["detections"]["lost"] > 0 and rep["detections"]["gained"] == 0
+    assert rep["frames"]["identical"] < rep["frames"]["compared"]
+    # Without stem ends the yaw is unknown: no track is a target any more.
+    assert all(r["replayed_track"] is None for r in rep["targets"]["list"])
+
+
+def _frames(cfg, n, seed=2):
+    cam = calibration.load_camera()
+    T = calibration.load_handeye().T_base_camera
+    world = World(cfg, WorldConfig(belt_speed=cfg.belt.speed, feed_x=-0.40), np.random.default_rng(seed))
+    world.prefill(0.40)
+    world.feed(20)
+    rend = render.Renderer(cam, T, cfg.belt.height, seed=seed)
+    rng = np.random.default_rng(seed + 1)
+    return cam, T, [rend.render(world.truth(), rng, stamp=0.2 * k, seq=k)[0] for k in range(n)]
+
+
+def test_the_shipped_detector_replays_exactly_from_the_command_line(cfg, tmp_path, capsys):
+    _, _, frames = _frames(cfg, 2)
+    det = cli.open_detector(None)
+    path = tmp_path / "real.mcap"
+    rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
+    for f in frames:
+        rec.frame(f)
+        rec.detections(f.stamp, f.seq, det.detect(f.rgb))
+    rec.close()
+    out = tmp_path / "report.json"
+    assert cli.main(["replay", str(path), "--fast", "--report", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["frames"]["identical"] == rep["frames"]["compared"] == 2
+    assert rep["detections"]["recorded"] > 0
+    assert "2/2 frames identical" in capsys.readouterr().out
+
+
+class SlowDisk(io.FileIO):
+    def write(self, b):
+        time.sleep(0.02)
+        return super().write(b)
+
+
+def test_a_slow_disk_drops_frames_first_counts_them_and_keeps_every_event(cfg, tmp_path):
+    cam, T, frames = _frames(cfg, 2)
+    path = tmp_path / "slow.mcap"
+    settings = RecordingSettings(frame_queue=1, colour="jpeg")
+    rec = Recorder(path, camera=cam, T_base_camera=T, settings=settings, opener=lambda p: SlowDisk(p, "wb"))
+    n = 12
+    for k in range(n):
+        f = Frame(frames[k % 2].rgb, frames[k % 2].depth, 0.2 * k, k)
+        rec.frame(f)
+        rec.detections(f.stamp, k, [])
+        rec.valves(f.stamp, {"gripper_closed": k % 2 == 1, "cylinder_extended": False, "belt_running": True})
+        rec.state(f.stamp, "running" if k % 2 else "paused")
+    rec.close()
+    assert rec.frames_dropped > 0 and rec.frames_written + rec.frames_dropped == n
+    d = reader.info(path)
+    assert d["topics"][topics.COLOUR]["count"] == rec.frames_written
+    for t in (topics.DETECTIONS, topics.VALVES, topics.LOG):
+        assert d["topics"][t]["count"] == n
+    assert d["recorder"]["frames_dropped"] == rec.frames_dropped
+    assert d["metadata"]["recorder"]["frames_dropped"] == str(rec.frames_dropped)
+
+
+def test_files_roll_over_by_size_each_readable_on_its_own(cfg, tmp_path):
+    cam, T, frames = _frames(cfg, 1)
+    rec = Recorder(tmp_path / "r.mcap", camera=cam, T_base_camera=T,
+                   settings=RecordingSettings(max_bytes=1, colour="jpeg"))
+    for k in range(3):
+        rec.frame(Frame(frames[0].rgb, frames[0].depth, 0.2 * k, k))
+    rec.close()
+    assert [p.name for p in rec.files] == ["r.mcap", "r-001.mcap", "r-002.mcap", "r-003.mcap"]
+    for p in rec.files[:3]:
+        d = reader.info(p)
+        assert d["closed_cleanly"] and d["topics"][topics.CALIBRATION]["count"] == 1
+        assert d["topics"][topics.COLOUR]["count"] == 1
+
+
+def _foreign(path):
+    with open(path, "wb") as f:
+        w = McapWriter(f)
+        w.start()
+        sid = w.register_schema("other.Thing", "jsonschema", b"{}")
+        ch = w.register_channel("/something/else", "json", sid)
+        w.add_message(ch, 1, b"{}", 1)
+        w.finish()
+
+
+@pytest.mark.parametrize("kind", ["text", "empty", "magic-only", "missing", "foreign", "events-only"])
+def test_bad_files_give_one_clear_line(kind, cfg, tmp_path, capsys):
+    p = tmp_path / "x.mcap"
+    if kind == "text":
+        p.write_text("not a recording\n")
+    elif kind == "empty":
+        p.write_bytes(b"")
+    elif kind == "magic-only":
+        p.write_bytes(reader.MAGIC[:5])
+    elif kind == "foreign":
+        _foreign(p)
+    elif kind == "events-only":
+        cam, T, _ = _frames(cfg, 0)
+        rec = Recorder(p, camera=cam, T_base_camera=T)
+        rec.state(0.0, "running")
+        rec.close()
+    code = cli.main(["replay", str(p), "--fast"])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert str(p) in err
+    if kind in ("foreign", "events-only"):
+        assert "no camera frames" in err
+        assert cli.main(["record", "info", str(p)]) == 0  # a readable file: info lists what is there
+    else:
+        assert cli.main(["record", "info", str(p)]) == 2
+        assert "Traceback" not in capsys.readouterr().err
+
+
+def test_jpeg_colour_is_honest_about_lossy_pixels(cfg, tmp_path):
+    cam, T, frames = _frames(cfg, 1)
+    det = PixelKeyedDetector()
+    det.known[det._key(frames[0].rgb)] = [Detection(0, "petiole", 0.9, (1.0, 2.0, 30.0, 40.0), (15.5, 21.0))]
+    p = tmp_path / "j.mcap"
+    rec = Recorder(p, camera=cam, T_base_camera=T, settings=RecordingSettings(colour="jpeg"),
+                   attachments={"cell.toml": (config.DEFAULT_PATH).read_bytes()})
+    rec.frame(frames[0])
+    rec.detections(frames[0].stamp, 0, det.detect(frames[0].rgb))
+    rec.close()
+    rep = replay.replay(p, det, "x")
+    assert rep["colour_format"] == "jpeg" and rep["detections"]["lost"] == 1
+    assert "JPEG (lossy)" in replay.format_report(rep)
