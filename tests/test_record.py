@@ -297,3 +297,19 @@ def test_jpeg_colour_is_honest_about_lossy_pixels(cfg, tmp_path):
     rep = replay.replay(p, det, "x")
     assert rep["colour_format"] == "jpeg" and rep["detections"]["lost"] == 1
     assert "JPEG (lossy)" in replay.format_report(rep)
+
+
+def test_recording_settings_come_from_the_cell_configuration(cfg, tmp_path):
+    assert RecordingSettings.from_config(cfg).colour == "png"
+    bad = tmp_path / "cell.toml"
+    bad.write_text(config.DEFAULT_PATH.read_text(encoding="utf-8").replace('colour = "png"', 'colour = "gif"'))
+    with pytest.raises(config.ConfigError, match="recording.colour"):
+        RecordingSettings.from_config(config.load(bad))
+
+
+@pytest.mark.parametrize("target", ["x.txt", "/proc/no/x.mcap"])
+def test_run_refuses_a_recording_it_cannot_write_before_it_starts(target, tmp_path, capsys):
+    p = target if target.startswith("/") else str(tmp_path / target)
+    assert cli.main(["run", "--cuttings", "1", "--workdir", str(tmp_path / "w"), "--record", p]) == 2
+    err = capsys.readouterr().err
+    assert p in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
