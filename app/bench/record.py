@@ -5,7 +5,8 @@ thread's work, the sink calls included: frame → detector → localiser → tra
 Blocks of frames alternate between no recording and the MCAP recorder (writing to a temporary file), so
 both see the same machine load. Keys: frame_ms_without, frame_ms_with (medians per frame), ratio
 (with / without), frames, frames_dropped, colour, encode_ms (the recorder thread's colour encoding of
-one frame, median), bytes_per_frame (of the file).
+one frame, median), bytes_per_frame (of the file). The control thread's joint samples (250 Hz) go to the
+recorder too, outside the timed part.
 """
 
 from __future__ import annotations
@@ -63,6 +64,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
         rec = Recorder(path, camera=cam, T_base_camera=T, settings=RecordingSettings(colour=args.colour))
         null = NullSink()
         period = 1.0 / args.rate
+        samples, q = int(round(period / 0.004)), np.zeros(6)
         next_t = time.monotonic()
         for k, frame in enumerate(frames):
             recording = (k // args.block) % 2 == 1
@@ -77,6 +79,9 @@ def main(argv: list[str], config_path: str | None = None) -> int:
             sink.observations(frame.stamp, obs)
             sink.tracks(frame.stamp, tracks)
             times[recording].append((time.perf_counter() - t0) * 1e3)
+            # The control thread's samples of the same interval (250 Hz), for the recorder to write too.
+            for j in range(samples):
+                sink.joints(frame.stamp + j * 0.004, q, q)
             time.sleep(max(0.0, next_t - time.monotonic()))  # the camera's pace: the next frame is not yet there
         rec.close()
         size = path.stat().st_size

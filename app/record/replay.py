@@ -62,9 +62,11 @@ class ReplaySource:
     def __init__(self, path: Path | str) -> None:
         self.recording = Recording.open(path)
         self.camera: CameraInfo | None = None
-        for m in self.recording.messages([topics.CALIBRATION]):
+        head = self.recording.messages([topics.CALIBRATION])
+        for m in head:
             self.camera = _camera(CameraCalibration.FromString(m.data))
             break
+        head.close()
         if self.camera is None:
             raise RecordingError(f"{self.recording.path}: no camera calibration ({topics.CALIBRATION})")
         self._it = self.recording.messages([topics.COLOUR, topics.DEPTH])
