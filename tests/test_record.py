@@ -313,3 +313,23 @@ def test_run_refuses_a_recording_it_cannot_write_before_it_starts(target, tmp_pa
     assert cli.main(["run", "--cuttings", "1", "--workdir", str(tmp_path / "w"), "--record", p]) == 2
     err = capsys.readouterr().err
     assert p in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+class FullDisk(io.FileIO):
+    def write(self, b):
+        if self.tell() + len(b) > 20_000:
+            raise OSError(28, "No space left on device")
+        return super().write(b)
+
+
+def test_a_full_disk_stops_the_recording_not_the_cell(cfg, tmp_path):
+    cam, T, frames = _frames(cfg, 1)
+    path = tmp_path / "full.mcap"
+    rec = Recorder(path, camera=cam, T_base_camera=T, settings=RecordingSettings(colour="jpeg"),
+                   opener=lambda p: FullDisk(p, "wb"))
+    for k in range(3):
+        rec.frame(Frame(frames[0].rgb, frames[0].depth, 0.2 * k, k))
+        rec.state(0.2 * k, "running")
+    rec.close()
+    assert "No space left" in rec.error
+    assert not reader.info(path)["closed_cleanly"]  # what reached the disk still reads

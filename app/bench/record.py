@@ -3,10 +3,11 @@
 Rendered frames (rendered beforehand: the renderer is the twin, not the cell) go through the perception
 thread's work, the sink calls included: frame → detector → localiser → tracker, at the camera's rate.
 Blocks of frames alternate between no recording and the MCAP recorder (writing to a temporary file), so
-both see the same machine load. Keys: frame_ms_without, frame_ms_with (medians per frame), ratio
-(with / without), frames, frames_dropped, colour, encode_ms (the recorder thread's colour encoding of
-one frame, median), bytes_per_frame (of the file). The control thread's joint samples (250 Hz) go to the
-recorder too, outside the timed part.
+both see the same machine load. The control thread's joint samples (250 Hz) go to the recorder too,
+outside the timed part. Keys: frame_ms_without, frame_ms_with (medians per frame), ratio (with /
+without: the median, over neighbouring pairs of blocks, of the ratio of their medians), frames,
+frames_dropped, colour, encode_ms (the recorder thread's colour encoding of one frame, median),
+bytes_per_frame (of the file).
 """
 
 from __future__ import annotations
@@ -95,10 +96,15 @@ def main(argv: list[str], config_path: str | None = None) -> int:
             cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, RecordingSettings().jpeg_quality])
         enc.append((time.perf_counter() - t0) * 1e3)
     without, with_ = statistics.median(times[False]), statistics.median(times[True])
+    # Each block with the recorder against the block without just before it: a machine whose load drifts
+    # (other work starting, stopping) moves both alike.
+    b = args.block
+    pairs = [statistics.median(times[True][i:i + b]) / statistics.median(times[False][i:i + b])
+             for i in range(0, min(len(times[True]), len(times[False])), b)]
     print(json.dumps({
         "frame_ms_without": without,
         "frame_ms_with": with_,
-        "ratio": with_ / without,
+        "ratio": statistics.median(pairs),
         "frames": len(times[True]),
         "frames_dropped": rec.frames_dropped,
         "colour": args.colour,

@@ -206,7 +206,7 @@ class Recorder:
                         last_flush = time.monotonic()
                     if done:
                         self._finish_file()
-                except (OSError, ValueError) as e:  # disk full, file gone: the cell goes on unrecorded
+                except (OSError, ValueError, RecordingError) as e:  # disk full, file gone: the cell goes on
                     self.error = f"recording stopped: {e}"
                     log.error("%s", self.error)
             if done:
