@@ -7,11 +7,13 @@ import argparse
 import json
 import logging
 import sys
-from collections.abc import Callable
+import time
 from dataclasses import replace
 from pathlib import Path
 
-from app.record.sink import NullSink, Sink
+from app.config import CellConfig, ConfigError
+from app.record.sink import Sink
+from app.service.settings import ServiceSettings
 
 DEFAULT_SOCKET = Path("/run/cuttage/ctl.sock")
 
@@ -21,12 +23,16 @@ CTL_REFUSED, CTL_UNREACHABLE = 1, 3
 STALE_S = 5.0  # s: a status this old means the control loop is stuck
 
 
-def null_sink(recording_dir: Path) -> Sink:
-    """No recording. The MCAP recorder plugs in here: a factory of the recording folder, closed on exit."""
-    return NullSink()
+def recorder(cfg: CellConfig, s: ServiceSettings, weights: str) -> Sink:
+    """The service records every start into its recording folder, one MCAP file each."""
+    from app.cli import UsageError
+    from app.record.recorder import RecordingError, RecordingSettings, for_cell
 
-
-SINK_FACTORY: Callable[[Path], Sink] = null_sink
+    path = s.recording_dir / time.strftime("cell-%Y%m%d-%H%M%S.mcap")
+    try:
+        return for_cell(path, cfg, weights, s.camera_calibration, s.handeye, RecordingSettings.from_config(cfg))
+    except (RecordingError, ConfigError) as e:
+        raise UsageError(f"recording: {e}") from None
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -128,7 +134,7 @@ def _status_text(s: dict) -> str:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     from app import calibration
-    from app.cli import UsageError, open_detector
+    from app.cli import DEFAULT_WEIGHTS, UsageError, open_detector
     from app.config import ConfigError
     from app.service.ctlsocket import ControlServer, CtlError
     from app.service.hardware import StartError
@@ -176,9 +182,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(s.detector_threads)
-        detector = open_detector(args.weights or (str(s.weights) if s.weights else None))
+        weights = args.weights or (str(s.weights) if s.weights else DEFAULT_WEIGHTS)
+        detector = open_detector(weights)
         log.info("detector loaded and warmed up")
-        sink = SINK_FACTORY(s.recording_dir)
+        sink = recorder(cfg, s, weights)
+        log.info("recording to %s", sink.path)
         notifier.status("starting: bus and drives")
         try:
             cell, loop, healthy = _compose(cfg, s, source, detector, sink, args)
