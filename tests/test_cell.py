@@ -46,3 +46,41 @@ def test_a_cutting_that_falls_from_the_gripper_is_counted_and_the_cell_goes_on(d
     assert math.isnan(rep["depth_ok_pct"])  # nothing reached the tray
     book = (tmp_path / "traybook.json").read_text()
     assert '"planted"' not in book and '"reserved"' not in book  # the cells were given back
+
+
+def _until(c: cell.SimCell, cond, limit_s: float) -> bool:
+    end = c.t + limit_s
+    while c.t < end:
+        c.step()
+        if cond():
+            return True
+    return False
+
+
+def test_pause_holds_between_cuttings_and_a_full_tray_waits_for_tray_replaced(detector, tmp_path):
+    from dataclasses import replace
+
+    base = config.load()
+    cfg = replace(base, tray=replace(base.tray, rows=1, cols=2))  # a two-cell tray fills after two cuttings
+    c = cell.SimCell(cfg, detector, cell.SimConfig(cuttings=3, seed=4), tmp_path)
+    try:
+        cy = c.cycle
+        cy.start(0.0)
+        assert _until(c, lambda: len(cy.records) == 1, 30.0)
+        cy.pause()
+        assert _until(c, lambda: cy.state == "paused" and cy.phase in ("released", "wait"), 10.0)
+        held_at = len(cy.records)
+        assert not _until(c, lambda: cy.phase == "approach", 4.0)  # paused: no new cutting is started
+        assert len(cy.records) == held_at
+        cy.resume()
+        assert _until(c, lambda: cy.waiting.startswith("tray full"), 40.0)
+        planted = [r for r in cy.records if r.outcome == "planted"]
+        assert c.book.full and len(planted) == 2
+        assert not _until(c, lambda: cy.phase == "approach", 3.0)  # a full tray: nothing more is picked
+        tray = c.book.tray_id
+        cy.tray_replaced()
+        assert c.book.tray_id == tray + 1 and not c.book.full
+        assert _until(c, lambda: any(r.outcome == "planted" for r in cy.records[len(planted):]), 30.0)
+        assert cy.records[-1].cell == 0  # the new tray's first cell
+    finally:
+        c.close()

@@ -18,6 +18,11 @@ class Det:
     conf: float
     grasp: tuple[float, float]
 
+    @property
+    def box(self) -> tuple[float, float, float, float]:
+        u, v = self.grasp
+        return (u - 10, v - 10, u + 10, v + 10)
+
 
 @pytest.fixture(scope="module")
 def cam():
@@ -129,3 +134,35 @@ def test_a_cutting_lost_for_some_frames_is_found_again_with_its_identity(cam, T,
     truth_then = np.array(placed[0].petiole(cfg.belt.height)[:2]) + [speed * (track.stamp + 1.0), 0.0]
     assert np.linalg.norm(ahead.xy - truth_then) < 0.002
     assert ahead.position_sigma > track.position_sigma
+
+
+def test_a_box_cut_by_the_image_edge_is_not_taken_for_a_petiole(cam, T):
+    loc = Localizer(cam, T, LocalizerConfig(0.2))
+    whole = Det(PETIOLE, 0.9, (640.0, 512.0))
+    cut = Det(PETIOLE, 0.9, (5.0, 512.0))  # its box reaches past u = 0: its centre is pulled inwards
+    obs = loc.observe([whole, cut], None, 0.0)
+    assert len(obs) == 1 and obs[0].petiole.pixel == (640.0, 512.0)
+
+
+def test_a_newly_seen_cutting_rides_at_the_belt_speed_the_other_tracks_show():
+    from app.perception.localize import CuttingObservation, WorldPoint
+
+    rng = np.random.default_rng(0)
+    speed, sigma = 0.05, 0.0006
+    tracker = Tracker(TrackerConfig(belt_speed_prior=0.03))  # the configured speed is off by 40 %
+
+    def obs(x0: float, t: float) -> CuttingObservation:
+        xyz = np.array([x0 + speed * t, 0.32, 0.2024]) + rng.normal(0, sigma, 3) * [1, 1, 0]
+        wp = WorldPoint(xyz, np.diag([sigma**2, sigma**2, 1e-8]), PETIOLE, 0.9, (0.0, 0.0), "fused", 49)
+        return CuttingObservation(wp, 0.0, 0.05, None, t)
+
+    for k in range(40):  # two cuttings tracked for 4 s at 10 Hz tell the belt's speed
+        tracker.update([obs(-0.30, k / 10), obs(-0.15, k / 10)], k / 10)
+    assert tracker.belt_speed() == pytest.approx(speed, abs=0.001)
+    for k in range(40, 43):  # a third cutting comes into view: three frames, and it is confirmed
+        tracker.update([obs(-0.30, k / 10), obs(-0.15, k / 10), obs(-0.33 - 4.0 * speed, k / 10)], k / 10)
+    new = max(tracker.tracks(), key=lambda s: s.ident)
+    assert new.confirmed and new.hits == 3
+    ahead = tracker.predict(new.ident, 4.2 + 1.0)
+    truth = -0.33 - 4.0 * speed + speed * 5.2
+    assert abs(ahead.xy[0] - truth) < 0.002  # where the gripper will find it a second later
