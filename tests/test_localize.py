@@ -166,3 +166,16 @@ def test_a_newly_seen_cutting_rides_at_the_belt_speed_the_other_tracks_show():
     ahead = tracker.predict(new.ident, 4.2 + 1.0)
     truth = -0.33 - 4.0 * speed + speed * 5.2
     assert abs(ahead.xy[0] - truth) < 0.002  # where the gripper will find it a second later
+
+
+def test_one_wrongly_paired_stem_end_does_not_turn_the_tracks_yaw():
+    from app.perception.localize import CuttingObservation, WorldPoint
+
+    tracker = Tracker(TrackerConfig(belt_speed_prior=0.05))
+    for k in range(12):
+        yaw = math.radians(50.0) if k == 8 else math.radians(5.0)  # frame 8 paired a neighbour's stem end
+        xyz = np.array([0.05 * k / 10, 0.32, 0.2024])
+        wp = WorldPoint(xyz, np.diag([3e-7, 3e-7, 1e-8]), PETIOLE, 0.9, (0.0, 0.0), "fused", 49)
+        tracker.update([CuttingObservation(wp, yaw, 0.02, None, k / 10)], k / 10)
+        (s,) = tracker.tracks()
+        assert abs(math.degrees(s.yaw) - 5.0) < 1.0

@@ -36,6 +36,9 @@ from app.record.sink import NullSink, Sink
 log = logging.getLogger("cell")
 
 IDLE, HOMING, RUNNING, PAUSED, STOPPING, FAULT = "idle", "homing", "running", "paused", "stopping", "fault"
+# Via points at these multiples of the configured heights, in turn, where the lower ones' path would touch
+# the cell: a higher detour with the time-optimal planner is shorter than the other planner's path.
+CLEARANCES = (1.0, 2.0, 3.0)
 
 
 class Arm(Protocol):
@@ -76,7 +79,7 @@ class CycleConfig:
     push_s: float = 0.15
     method: str = "ruckig"
     max_sigma: float = 0.002  # m: a target whose predicted position is less certain is refused
-    plan_compute_s: float = 0.05  # on the target device: the approach must be ready when the push ends
+    plan_compute_s: float = 0.05  # s a choice and its plan take on the target device, when made at the start
     intercept_iterations: int = 3
 
 
@@ -128,6 +131,8 @@ class Cycle:
         self._cur_cell: int | None = None
         self._taken: set[int] = set()
         self._retry_at = 0.0
+        self._fresh_lead = self.cc.plan_compute_s
+        self._next_fresh = False
         self.model_period = 0.004  # the stepping period: a precomputed plan must start within half of it
         self._cur_lb_from: np.ndarray | None = None
         self.waiting = ""
@@ -207,9 +212,10 @@ class Cycle:
         return out
 
     # Planning.
-    def _plan(self, waypoints: np.ndarray) -> tuple[JointTrajectory, float]:
-        """A trajectory through the waypoints that is clear of the cell (Collision where none is found)."""
-        methods = [self.cc.method] + [m for m in ("ruckig", "pso") if m != self.cc.method]
+    def _plan(self, waypoints: np.ndarray, fallback: bool = True) -> tuple[JointTrajectory, float]:
+        """A trajectory through the waypoints that is clear of the cell (Collision where none is found); with
+        `fallback`, the other planner where the configured one's path would touch."""
+        methods = [self.cc.method] + [m for m in ("ruckig", "pso") if m != self.cc.method and fallback]
         total, err = 0.0, None
         for m in methods:
             try:
@@ -244,7 +250,6 @@ class Cycle:
         # Most downstream first: it leaves the zone first.
         cands.sort(key=lambda t: -float(t.xy @ np.array([1.0, 0.0])))
         c = self.cc
-        up = np.array([0.0, 0.0, c.lift])
         for t in cands:
             # Cheap checks before any planning: in the zone and certain enough a typical approach later.
             guess = self.tracker.predict(t.ident, t_leave + 1.2)
@@ -252,10 +257,6 @@ class Cycle:
                 log.debug("track %d not yet: %.1f mm, x %.3f", t.ident, 1000 * guess.position_sigma, guess.xy[0])
                 continue
             try:
-                pose_from = fk(self.model, q_from)
-                retract = pose_from.copy()
-                retract[:3, 3] = pose_from[:3, 3] + pose_from[:3, 1] * c.retract  # up along the stem (tool +y)
-                q_r = self._q(retract, q_from)
                 arrive = t_leave + 1.5
                 total_plan = 0.0
                 for _ in range(c.intercept_iterations):
@@ -266,10 +267,7 @@ class Cycle:
                         raise ValueError("outside the pick zone")
                     xyz = np.array([pred.xy[0], pred.xy[1], bh + (pred.z - bh)])
                     grasp = layout.grasp_pose(pred.yaw, xyz)
-                    above = layout.grasp_pose(pred.yaw, xyz + up)
-                    q_above = self._q(above, q_r)
-                    q_g = self._q(grasp, q_above)
-                    traj, ps = self._plan(np.array([q_from, q_r, q_above, q_g]))
+                    traj, q_g, ps = self._approach(q_from, grasp)
                     total_plan += ps
                     arrive = t_leave + traj.duration
                 length = t.stem_length if math.isfinite(t.stem_length) else self.cfg.insertion.grip_to_stem_end
@@ -278,6 +276,26 @@ class Cycle:
                 log.debug("track %d refused: %s", t.ident, e)
                 continue
         return None
+
+    def _approach(self, q_from: np.ndarray, grasp: np.ndarray) -> tuple[JointTrajectory, np.ndarray, float]:
+        """From the insertion pose, up along the stem, over the target and down to the grasp pose; through
+        higher via points where the direct ones would touch the belt (the wrist turns over on the way)."""
+        c, err, total = self.cc, None, 0.0
+        pose_from = fk(self.model, q_from)
+        for clear in CLEARANCES:
+            retract = pose_from.copy()
+            retract[:3, 3] = pose_from[:3, 3] + pose_from[:3, 1] * c.retract * clear  # up along the stem
+            above = grasp.copy()
+            above[2, 3] += c.lift * clear
+            try:
+                q_r = self._q(retract, q_from)
+                q_above = self._q(above, q_r)
+                q_g = self._q(grasp, q_above)
+                traj, ps = self._plan(np.array([q_from, q_r, q_above, q_g]), fallback=clear == CLEARANCES[-1])
+                return traj, q_g, total + ps
+            except Collision as e:
+                err = e
+        raise err
 
     def _go(self, traj: JointTrajectory, now: float) -> None:
         if traj.duration > 0:  # already there: nothing to stream
@@ -339,16 +357,28 @@ class Cycle:
             self.waiting = "tray full: waiting for tray-replaced"
             return
         nxt = self._next
+        if nxt is not None:
+            lead = nxt[-1] - now
+            if lead > 0.5 * self.model_period:  # planned to leave a little later: the cutting is not there yet
+                self.phase, self.waiting = "wait", ""
+                return
+            if lead < -0.5 * self.model_period:
+                nxt = None  # planned for an earlier start: the cutting has moved on from where that plan goes
+                if self._next_fresh:  # computing took longer than allowed for: allow more from now on
+                    self._fresh_lead = min(2 * self._fresh_lead, 0.5)
+                    log.warning("planning took longer than %.0f ms; allowing %.0f ms", 1e3 * self._fresh_lead / 2,
+                                1e3 * self._fresh_lead)
         self._next = None
-        if nxt is not None and abs(nxt[-1] - now) > 0.5 * self.model_period:
-            nxt = None  # planned for another start time: the cutting will not be where that plan goes
-        if nxt is None and now >= self._retry_at:
-            nxt = self.choose(now, q_from, now)
-            # Tracks change only with frames: look again a little later, not every control period.
-            self._retry_at = now + 0.1
         if nxt is None:
-            self.waiting = "no target"
+            if now >= self._retry_at:
+                # A choice made now leaves once it is computed, as on the target device.
+                lead = math.ceil(self._fresh_lead / self.model_period - 1e-9) * self.model_period
+                self._next = self.choose(now, q_from, now + lead)
+                self._next_fresh = True
+                # Tracks change only with frames: look again a little later, not every control period.
+                self._retry_at = now + 0.1
             self.phase = "wait"
+            self.waiting = "" if self._next is not None else "no target"
             return
         self.waiting = ""
         t, traj, grasp, q_g, ps, length, xyz, q_chosen, t_leave = nxt
@@ -385,7 +415,7 @@ class Cycle:
         cell_xyz, alpha = self._cells[rec.cell], self._alpha[rec.cell]
         ins = _insertion_pose(self.cfg, cell_xyz, rec.stem_length, alpha, 0.0)
         q_i = None
-        for clear in (1.0, 2.0, 3.0):  # higher via points when the direct ones would touch the cell
+        for clear in CLEARANCES:  # higher via points when the direct ones would touch the cell
             lift_pose = fk(self.model, q)
             lift_pose[:3, 3] += np.array([0.0, 0.0, c.lift * clear])
             above = _insertion_pose(self.cfg, cell_xyz, rec.stem_length, alpha, c.approach * clear)
@@ -393,7 +423,7 @@ class Cycle:
                 q_l = self._q(lift_pose, q)
                 q_a = self._q(above, q_l)
                 q_i = self._q(ins, q_a)
-                traj, ps = self._plan(np.array([q, q_l, q_a, q_i]))
+                traj, ps = self._plan(np.array([q, q_l, q_a, q_i]), fallback=clear == CLEARANCES[-1])
                 break
             except (Collision, ik.Unreachable, ik.OutOfLimits) as e:
                 log.info("transfer to cell %d: %s", rec.cell, e)
@@ -412,7 +442,10 @@ class Cycle:
         self._go(traj, now)
         self.phase = "transfer"
         # While the cutting travels: the next target, planned from the insertion pose onwards.
-        self._next = self.choose(now, q_i, now + traj.duration + c.push_s + c.open_s)
+        # It leaves when the release is done: the push and the opening end on control periods, so a few periods
+        # of slack make sure the plan waits for the arm, never the arm for a plan already stale.
+        self._next = self.choose(now, q_i, now + traj.duration + c.push_s + c.open_s + 4 * self.model_period)
+        self._next_fresh = False
 
     def _finish(self, now: float) -> None:
         rec = self._cur

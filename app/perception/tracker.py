@@ -30,7 +30,8 @@ class TrackerConfig:
     gate_floor: float = 0.006  # m: never gate tighter than this
     confirm_hits: int = 3
     max_misses: int = 8
-    yaw_gain: float = 0.3
+    yaw_window: int = 15  # frames of yaw kept per track
+    yaw_inlier: float = 0.26  # rad (15°) from the samples' median: farther is a wrong pairing
 
 
 @dataclass(frozen=True)
@@ -70,10 +71,22 @@ class _Track:
     confirmed: bool = False
     stem_length: float = math.nan
     stem_samples: list = field(default_factory=list)
+    yaw_samples: list = field(default_factory=list)
 
 
 def _wrap(a: float) -> float:
     return math.atan2(math.sin(a), math.cos(a))
+
+
+def _robust_yaw(samples: list[float], frame_sigma: float, inlier: float) -> tuple[float, float]:
+    """Circular mean of the samples near their circular median, and its 1-σ (rad)."""
+    a = np.asarray(samples)
+    # The circular median: the sample with the least summed angular distance to the others.
+    d = np.abs(np.angle(np.exp(1j * (a[:, None] - a[None, :]))))
+    med = a[int(np.argmin(d.sum(axis=1)))]
+    near = a[np.abs(np.angle(np.exp(1j * (a - med)))) <= inlier]
+    mean = float(np.angle(np.exp(1j * near).mean()))
+    return mean, frame_sigma / math.sqrt(len(near)) if len(near) > 1 else frame_sigma
 
 
 class Tracker:
@@ -171,7 +184,8 @@ class Tracker:
         for j, o in enumerate(observations):
             if j not in matched_o:
                 self._tracks.append(_Track(self._next, self._new_filter(o), stamp, o.yaw, o.yaw_sigma,
-                                           float(o.petiole.xyz[2])))
+                                           float(o.petiole.xyz[2]),
+                                           yaw_samples=[o.yaw] if math.isfinite(o.yaw) else []))
                 self._next += 1
         return self.tracks()
 
@@ -185,12 +199,11 @@ class Tracker:
             t.stem_samples.append(float(np.linalg.norm(o.stem_end.xyz[:2] - o.petiole.xyz[:2])))
             t.stem_length = float(np.median(t.stem_samples[-25:]))
         if math.isfinite(o.yaw):
-            if not math.isfinite(t.yaw):
-                t.yaw, t.yaw_sigma = o.yaw, o.yaw_sigma
-            else:
-                k = self.cfg.yaw_gain
-                t.yaw = _wrap(t.yaw + k * _wrap(o.yaw - t.yaw))
-                t.yaw_sigma = math.sqrt((1 - k) ** 2 * t.yaw_sigma**2 + k**2 * o.yaw_sigma**2)
+            # The yaw of the recent frames, robustly: one stem end paired wrongly (a neighbour's, a leaf taken
+            # for one) turns a single frame's yaw by tens of degrees, and the jaws tolerate far less.
+            t.yaw_samples.append(o.yaw)
+            del t.yaw_samples[: -self.cfg.yaw_window]
+            t.yaw, t.yaw_sigma = _robust_yaw(t.yaw_samples, o.yaw_sigma, self.cfg.yaw_inlier)
 
     def _state(self, t: _Track, kf_x: np.ndarray, cov: np.ndarray, stamp: float) -> TrackState:
         return TrackState(t.ident, stamp, kf_x[:2].copy(), kf_x[2:].copy(), t.yaw, t.yaw_sigma, cov.copy(),

@@ -14,6 +14,7 @@ push's spread; depth is measured below the tray surface, inclination between the
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 
@@ -22,6 +23,8 @@ import numpy as np
 from app.config import CellConfig
 from app.sim import scenes
 from app.sim.cuttings import Placed
+
+log = logging.getLogger("sim")
 
 
 @dataclass(frozen=True)
@@ -109,7 +112,7 @@ class World:
     def grasp(self, tool: np.ndarray) -> Held | None:
         """Close the jaws at tool pose T_base_tool: the cutting held, or None (missed)."""
         bh = self.cfg.belt.height
-        best = None
+        best, nearest = None, None
         for p in self.on_belt:
             pet = p.petiole(bh)
             stem_dir = np.array([math.cos(p.heading), math.sin(p.heading)])  # cut end → tip
@@ -123,9 +126,14 @@ class World:
             yaw_err = math.atan2(float(a[0] * jaw[1] - a[1] * jaw[0]), float(jaw @ a))
             ok = (abs(across) <= self.wc.jaw_margin and abs(along) <= self.wc.jaw_half_length
                   and abs(yaw_err) <= self.wc.jaw_yaw_tolerance)
+            if nearest is None or math.hypot(along, across) < nearest[0]:
+                nearest = (math.hypot(along, across), p.ident, along, across, yaw_err)
             if ok and (best is None or math.hypot(along, across) < math.hypot(best[1], best[2])):
                 best = (p, along, across)
         if best is None:
+            if nearest is not None:
+                log.info("jaws closed on nothing: nearest cutting %d %.1f mm along, %.1f mm across, %.0f° turned",
+                         nearest[1], 1e3 * nearest[2], 1e3 * nearest[3], math.degrees(nearest[4]))
             return None
         p, along, across = best
         force = self.rng.uniform(*self.wc.grip_force)
@@ -149,7 +157,8 @@ class World:
         return {"depth_m": depth, "inclination_rad": incl,
                 "depth_ok": ins.depth_range[0] <= depth <= ins.depth_range[1],
                 "vertical_ok": ins.inclination_range[0] <= incl <= ins.inclination_range[1],
-                "damaged": held.damaged, "stem_end_xyz": end.tolist()}
+                "damaged": held.damaged, "stem_end_xyz": end.tolist(),
+                "petiole_to_end_m": float(c.petiole_u), "grip_along_m": float(held.along)}
 
     def dropped(self) -> bool:
         return bool(self.rng.random() < self.wc.drop_probability)
