@@ -79,6 +79,8 @@ class CycleConfig:
     push_s: float = 0.15
     method: str = "ruckig"
     max_sigma: float = 0.002  # m: a target whose predicted position is less certain is refused
+    max_yaw_sigma: float = math.radians(3)  # the jaws tolerate a turn of 20°; the yaw must be far surer
+    yaw_replan: float = math.radians(5)  # a precomputed plan whose target's yaw has since moved this far is redone
     plan_compute_s: float = 0.05  # s a choice and its plan take on the target device, when made at the start
     intercept_iterations: int = 3
 
@@ -246,7 +248,8 @@ class Cycle:
         and t_leave only, so a replay asks it again with the recorded ones."""
         bx, by, bh = self.cfg.belt.pick_x, self.cfg.belt.pick_y, self.cfg.belt.height
         cands = [t for t in self.tracker.tracks()
-                 if t.confirmed and t.ident not in self._taken and math.isfinite(t.yaw)]
+                 if t.confirmed and t.ident not in self._taken and math.isfinite(t.yaw)
+                 and t.yaw_sigma <= self.cc.max_yaw_sigma]
         # Most downstream first: it leaves the zone first.
         cands.sort(key=lambda t: -float(t.xy @ np.array([1.0, 0.0])))
         c = self.cc
@@ -296,6 +299,13 @@ class Cycle:
             except Collision as e:
                 err = e
         raise err
+
+    def _still_valid(self, planned, now: float) -> bool:
+        try:
+            cur = self.tracker.predict(planned.ident, now)
+        except KeyError:
+            return False
+        return abs(math.atan2(math.sin(cur.yaw - planned.yaw), math.cos(cur.yaw - planned.yaw))) <= self.cc.yaw_replan
 
     def _go(self, traj: JointTrajectory, now: float) -> None:
         if traj.duration > 0:  # already there: nothing to stream
@@ -362,7 +372,9 @@ class Cycle:
             if lead > 0.5 * self.model_period:  # planned to leave a little later: the cutting is not there yet
                 self.phase, self.waiting = "wait", ""
                 return
-            if lead < -0.5 * self.model_period:
+            if lead >= -0.5 * self.model_period and not self._still_valid(nxt[0], now):
+                nxt = None  # the track's yaw has moved since it was planned: plan again
+            elif lead < -0.5 * self.model_period:
                 nxt = None  # planned for an earlier start: the cutting has moved on from where that plan goes
                 if self._next_fresh:  # computing took longer than allowed for: allow more from now on
                     self._fresh_lead = min(2 * self._fresh_lead, 0.5)

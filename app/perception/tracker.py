@@ -84,9 +84,13 @@ def _robust_yaw(samples: list[float], frame_sigma: float, inlier: float) -> tupl
     # The circular median: the sample with the least summed angular distance to the others.
     d = np.abs(np.angle(np.exp(1j * (a[:, None] - a[None, :]))))
     med = a[int(np.argmin(d.sum(axis=1)))]
-    near = a[np.abs(np.angle(np.exp(1j * (a - med)))) <= inlier]
+    dev = np.angle(np.exp(1j * (a - med)))
+    near = a[np.abs(dev) <= inlier]
     mean = float(np.angle(np.exp(1j * near).mean()))
-    return mean, frame_sigma / math.sqrt(len(near)) if len(near) > 1 else frame_sigma
+    if len(near) < 0.75 * len(a):  # the frames disagree: which stem end is this petiole's is not settled yet
+        return mean, math.pi
+    spread = float(np.std(dev[np.abs(dev) <= inlier])) if len(near) > 1 else frame_sigma
+    return mean, max(frame_sigma, spread) / math.sqrt(len(near))
 
 
 class Tracker:
