@@ -188,29 +188,34 @@ class Cycle:
         self.book.replace_tray()
         log.info("tray replaced: tray %d", self.book.tray_id)
 
+    def _alphas_from(self, alpha: float) -> list[float]:
+        """alpha, then 5° less at a time, down to 5° inside the accepted range."""
+        lo = self.cfg.insertion.inclination_range[0] + math.radians(5)
+        out = [alpha]
+        while out[-1] - math.radians(5) >= lo - 1e-9:
+            out.append(out[-1] - math.radians(5))
+        return out
+
     def _inclinations(self) -> list[float]:
         """Per tray cell, the steepest inclination (the configured one first, then 5° less at a time, not
         below 5° inside the accepted range) whose insertion and pre-insertion poses are reachable and clear
         of the tray: over the far cells the forearm would reach down into the tray at 90°."""
-        ins = self.cfg.insertion
-        lo = ins.inclination_range[0] + math.radians(5)
         out = []
         for i, cell in enumerate(self._cells):
-            alpha = ins.inclination
-            while True:
+            for alpha in self._alphas_from(self.cfg.insertion.inclination):
                 try:
                     q = self.model.home
+                    clear = True
                     for lift in (self.cc.approach, 0.0):
                         q = self._q(layout.insertion_pose(self.cfg, cell, alpha, lift), q)
-                        if self.geometry.contact(q):
-                            raise Collision(*self.geometry.contact(q), 0.0, q)
+                        clear = clear and self.geometry.contact(q) is None
+                except (ik.Unreachable, ik.OutOfLimits):
+                    clear = False
+                if clear:
+                    out.append(alpha)
                     break
-                except (ik.Unreachable, ik.OutOfLimits, Collision) as e:
-                    if alpha - math.radians(5) < lo - 1e-9:
-                        raise ValueError(f"tray cell {i}: no inclination in the accepted range reaches it clear "
-                                         f"of the tray ({e})") from None
-                    alpha -= math.radians(5)
-            out.append(alpha)
+            else:
+                raise ValueError(f"tray cell {i}: no inclination in the accepted range reaches it clear of the tray")
         return out
 
     # Planning.
@@ -424,22 +429,31 @@ class Cycle:
             self.phase = "released"
             return
         c = self.cc
-        cell_xyz, alpha = self._cells[rec.cell], self._alpha[rec.cell]
-        ins = _insertion_pose(self.cfg, cell_xyz, rec.stem_length, alpha, 0.0)
+        cell_xyz = self._cells[rec.cell]
         q_i = None
-        for clear in CLEARANCES:  # higher via points when the direct ones would touch the cell
-            lift_pose = fk(self.model, q)
-            lift_pose[:3, 3] += np.array([0.0, 0.0, c.lift * clear])
-            above = _insertion_pose(self.cfg, cell_xyz, rec.stem_length, alpha, c.approach * clear)
+        # The cell's inclination first; a short stem puts the wrist lower, so less steep where that touches.
+        for alpha in self._alphas_from(self._alpha[rec.cell]):
+            ins = _insertion_pose(self.cfg, cell_xyz, rec.stem_length, alpha, 0.0)
             try:
-                q_l = self._q(lift_pose, q)
-                q_a = self._q(above, q_l)
-                q_i = self._q(ins, q_a)
-                traj, ps = self._plan(np.array([q, q_l, q_a, q_i]), fallback=clear == CLEARANCES[-1])
+                if self.geometry.contact(self._q(ins, q)):
+                    continue  # the insertion pose itself touches: no via point helps, lean more
+            except (ik.Unreachable, ik.OutOfLimits):
+                continue
+            for clear in CLEARANCES:  # higher via points when the direct ones would touch the cell
+                lift_pose = fk(self.model, q)
+                lift_pose[:3, 3] += np.array([0.0, 0.0, c.lift * clear])
+                above = _insertion_pose(self.cfg, cell_xyz, rec.stem_length, alpha, c.approach * clear)
+                try:
+                    q_l = self._q(lift_pose, q)
+                    q_a = self._q(above, q_l)
+                    q_i = self._q(ins, q_a)
+                    traj, ps = self._plan(np.array([q, q_l, q_a, q_i]), fallback=clear == CLEARANCES[-1])
+                    break
+                except (Collision, ik.Unreachable, ik.OutOfLimits) as e:
+                    log.info("transfer to cell %d at %.0f°: %s", rec.cell, math.degrees(alpha), e)
+                    q_i = None
+            if q_i is not None:
                 break
-            except (Collision, ik.Unreachable, ik.OutOfLimits) as e:
-                log.info("transfer to cell %d: %s", rec.cell, e)
-                q_i = None
         if q_i is None:
             self._state = FAULT
             self.sink.state(now, FAULT, f"no collision-free transfer to tray cell {rec.cell}")
