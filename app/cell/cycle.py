@@ -325,8 +325,9 @@ class Cycle:
             self._state = FAULT
             self.sink.state(now, FAULT, cause)
             log.error("fault: %s", cause)
-            if self._cur_cell is not None and self.phase in ("approach", "closing"):
-                self.book.release(self._cur_cell)  # nothing went into the tray yet
+            if self._cur_cell is not None and self.phase in ("approach", "closing", "transfer"):
+                # Nothing went into the tray yet: the cut end enters the medium only with the push.
+                self.book.release(self._cur_cell)
             return
         if self.state in (IDLE, FAULT) or self.arm.busy():
             return
