@@ -7,7 +7,7 @@ both see the same machine load. The control thread's joint samples (250 Hz) go t
 outside the timed part. Keys: frame_ms_without, frame_ms_with (medians per frame), ratio (with /
 without: the median, over neighbouring pairs of blocks, of the ratio of their medians), frames,
 frames_dropped, colour, encode_ms (the recorder thread's colour encoding of one frame, median),
-bytes_per_frame (of the file).
+bytes_per_frame (of the file), detector_threads.
 """
 
 from __future__ import annotations
@@ -38,11 +38,20 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     p.add_argument("--rate", type=float, default=5.0, help="camera frame rate (Hz), the sim cell's")
     p.add_argument("--colour", choices=("png", "jpeg"), default="png")
     p.add_argument("--weights", default=None)
+    p.add_argument("--detector-threads", type=int, default=None,
+                   help="CPU threads of the detector (default: service.detector_threads, as the service runs it)")
     p.add_argument("--seed", type=int, default=1)
     args = p.parse_args(argv)
     from app.cli import open_detector
 
     cfg = config.load(config_path)
+    threads = args.detector_threads
+    if threads is None:
+        r = cfg.section("service")
+        threads = r.integer("detector_threads") if r.has("detector_threads") else 1
+    import torch
+
+    torch.set_num_threads(threads)  # the rest of the cores stay free for the control loop and the recorder
     det = open_detector(args.weights)
     cam = calibration.load_camera()
     T = calibration.load_handeye().T_base_camera
@@ -107,7 +116,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
         "ratio": statistics.median(pairs),
         "frames": len(times[True]),
         "frames_dropped": rec.frames_dropped,
-        "colour": args.colour,
+        "colour": args.colour, "detector_threads": threads,
         "encode_ms": statistics.median(enc),
         "bytes_per_frame": size / max(rec.frames_written, 1),
     }))
