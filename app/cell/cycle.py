@@ -203,15 +203,8 @@ class Cycle:
         out = []
         for i, cell in enumerate(self._cells):
             for alpha in self._alphas_from(self.cfg.insertion.inclination):
-                try:
-                    q = self.model.home
-                    clear = True
-                    for lift in (self.cc.approach, 0.0):
-                        q = self._q(layout.insertion_pose(self.cfg, cell, alpha, lift), q)
-                        clear = clear and self.geometry.contact(q) is None
-                except (ik.Unreachable, ik.OutOfLimits):
-                    clear = False
-                if clear:
+                poses = [layout.insertion_pose(self.cfg, cell, alpha, lift) for lift in (self.cc.approach, 0.0)]
+                if self._clear(poses, self.model.home):
                     out.append(alpha)
                     break
             else:
@@ -246,6 +239,18 @@ class Cycle:
 
     def _q(self, pose: np.ndarray, near: np.ndarray) -> np.ndarray:
         return ik.ik(self.model, pose, current=near)
+
+    def _clear(self, poses: list[np.ndarray], near: np.ndarray) -> bool:
+        """Each pose reachable (IK from the one before, the first from `near`) and clear of the cell."""
+        q = near
+        try:
+            for pose in poses:
+                q = self._q(pose, q)
+                if self.geometry.contact(q) is not None:
+                    return False
+        except (ik.Unreachable, ik.OutOfLimits):
+            return False
+        return True
 
     def choose(self, now: float, q_from: np.ndarray, t_leave: float) -> tuple | None:
         """The next target and its approach trajectory, leaving q_from at t_leave: the first confirmed,
@@ -288,7 +293,7 @@ class Cycle:
     def _approach(self, q_from: np.ndarray, grasp: np.ndarray) -> tuple[JointTrajectory, np.ndarray, float]:
         """From the insertion pose, up along the stem, over the target and down to the grasp pose; through
         higher via points where the direct ones would touch the belt (the wrist turns over on the way)."""
-        c, err, total = self.cc, None, 0.0
+        c, err = self.cc, None
         pose_from = fk(self.model, q_from)
         for clear in CLEARANCES:
             retract = pose_from.copy()
@@ -300,7 +305,7 @@ class Cycle:
                 q_above = self._q(above, q_r)
                 q_g = self._q(grasp, q_above)
                 traj, ps = self._plan(np.array([q_from, q_r, q_above, q_g]), fallback=clear == CLEARANCES[-1])
-                return traj, q_g, total + ps
+                return traj, q_g, ps
             except Collision as e:
                 err = e
         raise err
@@ -310,7 +315,7 @@ class Cycle:
             cur = self.tracker.predict(planned.ident, now)
         except KeyError:
             return False
-        return abs(math.atan2(math.sin(cur.yaw - planned.yaw), math.cos(cur.yaw - planned.yaw))) <= self.cc.yaw_replan
+        return abs(math.remainder(cur.yaw - planned.yaw, math.tau)) <= self.cc.yaw_replan
 
     def _go(self, traj: JointTrajectory, now: float) -> None:
         if traj.duration > 0:  # already there: nothing to stream
@@ -378,14 +383,14 @@ class Cycle:
             if lead > 0.5 * self.model_period:  # planned to leave a little later: the cutting is not there yet
                 self.phase, self.waiting = "wait", ""
                 return
-            if lead >= -0.5 * self.model_period and not self._still_valid(nxt[0], now):
-                nxt = None  # the track's yaw has moved since it was planned: plan again
-            elif lead < -0.5 * self.model_period:
+            if lead < -0.5 * self.model_period:
                 nxt = None  # planned for an earlier start: the cutting has moved on from where that plan goes
                 if self._next_fresh:  # computing took longer than allowed for: allow more from now on
                     self._fresh_lead = min(2 * self._fresh_lead, 0.5)
                     log.warning("planning took longer than %.0f ms; allowing %.0f ms", 1e3 * self._fresh_lead / 2,
                                 1e3 * self._fresh_lead)
+            elif not self._still_valid(nxt[0], now):
+                nxt = None  # the track's yaw has moved since it was planned: plan again
         self._next = None
         if nxt is None:
             if now >= self._retry_at:
@@ -435,11 +440,8 @@ class Cycle:
         # The cell's inclination first; a short stem puts the wrist lower, so less steep where that touches.
         for alpha in self._alphas_from(self._alpha[rec.cell]):
             ins = _insertion_pose(self.cfg, cell_xyz, rec.stem_length, alpha, 0.0)
-            try:
-                if self.geometry.contact(self._q(ins, q)):
-                    continue  # the insertion pose itself touches: no via point helps, lean more
-            except (ik.Unreachable, ik.OutOfLimits):
-                continue
+            if not self._clear([ins], q):
+                continue  # the insertion pose itself touches: no via point helps, lean more
             for clear in CLEARANCES:  # higher via points when the direct ones would touch the cell
                 lift_pose = fk(self.model, q)
                 lift_pose[:3, 3] += np.array([0.0, 0.0, c.lift * clear])

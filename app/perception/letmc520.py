@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import collections
 import functools
-import logging
 import math
 import os
 import threading
@@ -32,8 +31,6 @@ from app.calibration import CameraInfo
 from app.config import CellConfig, ConfigError
 from app.perception.frame import Frame
 from app.perception.source import CameraError
-
-log = logging.getLogger("camera")
 
 DEFAULT_REGISTRATION = calibration.CALIB_DIR / "depth.yaml"
 

@@ -81,17 +81,14 @@ class CellGeometry:
         import pinocchio as pin
 
         self.model = model
-        self.margin = margin
         self.pm = pin.buildModelFromXML(urdf.urdf(model))
         self.gm = pin.GeometryModel()
-        self._radius: dict[str, float] = {}
         for name, c in ARM.items():
             frame = self.pm.getFrameId(c.link) if c.link != "base" else 0
             joint = self.pm.frames[frame].parentJoint if c.link != "base" else 0
             at_frame = self.pm.frames[frame].placement if c.link != "base" else pin.SE3.Identity()
             place, length = _segment_placement(np.array(c.a, float), np.array(c.b, float))
             self._add(name, joint, frame, at_frame * place, coal.Capsule(c.radius + margin, length))
-            self._radius[name] = c.radius
         for name, centre, size, yaw in self._world(cfg, T_base_camera):
             R = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1.0]])
             self._add(name, 0, 0, pin.SE3(R, np.asarray(centre, float)), coal.Box(*size))
@@ -100,7 +97,6 @@ class CellGeometry:
         ids = {g.name: i for i, g in enumerate(self.gm.geometryObjects)}
         for a, b in pairs:
             self.gm.addCollisionPair(pin.CollisionPair(ids[a], ids[b]))
-        self.pairs = pairs
 
     def _add(self, name: str, joint: int, frame: int, placement, shape) -> None:
         import pinocchio as pin

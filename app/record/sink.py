@@ -39,6 +39,18 @@ class Sink(Protocol):
     def close(self) -> None: ...
 
 
+def record_control(sink: Sink, stamp: float, status, last_valves: dict[str, bool]) -> dict[str, bool]:
+    """The control loop's status (app.control.loop.Status) to the sink: joint setpoints and feedback every
+    cycle, the valve outputs when they changed from `last_valves`. Returns the outputs now."""
+    from dataclasses import asdict
+
+    sink.joints(stamp, status.q_command, status.q_actual)
+    valves = asdict(status.valves)
+    if valves != last_valves:
+        sink.valves(stamp, valves)
+    return valves
+
+
 class NullSink:
     """No recording."""
 

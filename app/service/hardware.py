@@ -12,7 +12,7 @@ import logging
 import queue
 import threading
 import time
-from dataclasses import asdict, replace
+from dataclasses import replace
 
 import numpy as np
 
@@ -31,7 +31,7 @@ from app.perception.source import CameraError, FrameSource
 from app.perception.tracker import Tracker, TrackerConfig
 from app.planning.collision import CellGeometry
 from app.planning.trajectory import JointTrajectory
-from app.record.sink import Sink
+from app.record.sink import Sink, record_control
 from app.service.settings import ServiceSettings
 
 log = logging.getLogger("service")
@@ -200,12 +200,7 @@ class HardwareCell:
             except queue.Empty:
                 break
             self.sink.tracks(stamp, self.tracker.update(obs, stamp))
-        st = self.loop.status
-        self.sink.joints(now, st.q_command, st.q_actual)
-        valves = asdict(st.valves)
-        if valves != self._valves:
-            self.sink.valves(now, valves)
-            self._valves = valves
+        self._valves = record_control(self.sink, now, self.loop.status, self._valves)
         self.cycle.step(now)
         self.t = now + self.period
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +27,7 @@ from app.perception.localize import Localizer, LocalizerConfig
 from app.perception.tracker import Tracker, TrackerConfig
 from app.planning.collision import CellGeometry
 from app.planning.trajectory import JointTrajectory
-from app.record.sink import NullSink, Sink
+from app.record.sink import NullSink, Sink, record_control
 from app.sim import render, truth
 from app.sim.camera import SimCamera
 from app.sim.world import Held, World, WorldConfig
@@ -186,12 +186,7 @@ class SimCell:
             self.sink.observations(frame.stamp, obs)
             self.sink.tracks(frame.stamp, tracks)
         self.arm.tick(t)
-        st = self.arm.rig.loop.status
-        self.sink.joints(t, st.q_command, st.q_actual)
-        valves = asdict(st.valves)
-        if valves != self._valves:
-            self.sink.valves(t, valves)
-            self._valves = valves
+        self._valves = record_control(self.sink, t, self.arm.rig.loop.status, self._valves)
         self.cycle.step(t)
         self.t = round(t + self.period, 9)
 
