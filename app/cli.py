@@ -280,7 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--from", dest="from_", type=_joints, required=True, metavar="Q")
     s.add_argument("--via", type=_joints, action="append", default=[], metavar="Q")
     s.add_argument("--to", type=_joints, required=True, metavar="Q")
-    s.add_argument("--method", choices=("pso", "pso-printed", "pso-basic", "optimum", "ruckig", "conventional"),
+    s.add_argument("--method", choices=("pso", "pso-printed", "pso-basic", "optimum", "ruckig", "topp", "conventional"),
                    default="pso")
     s.add_argument("--out", metavar="FILE.csv", help="samples t,q1..q6,qd1..qd6,qdd1..qdd6")
     s.add_argument("--rate", type=_finite, default=1000.0, metavar="HZ")

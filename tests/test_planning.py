@@ -5,8 +5,9 @@ import json
 import numpy as np
 import pytest
 
+from app.cell.cycle import rest_to_rest_time
 from app.cli import main
-from app.planning import moves, planner, poly353, pso
+from app.planning import moves, planner, poly353, pso, topp
 from app.planning.poly353 import Limits
 
 TOL = 1e-9
@@ -65,6 +66,28 @@ def test_swarms_reach_the_reference_optimum(plans):
     for m in ("pso", "pso-printed", "pso-basic"):
         assert opt - 1e-6 <= plans[m].duration <= 1.01 * opt
     assert plans["ruckig"].duration < opt < plans["conventional"].duration
+
+
+def test_path_timing_beats_the_joint_space_planners_where_the_tcp_limit_binds(arm, move, plans):
+    # Slowing everything for the TCP's peak gives time away; timing along the path does not.
+    t = plans["topp"].duration
+    assert t < 0.9 * plans["ruckig"].duration
+    assert t >= rest_to_rest_time(move[0], move[3], arm.max_velocity, arm.max_acceleration)
+    assert planner.check(arm, plans["topp"].trajectory, move).max_tcp_ratio > 0.99  # the limit is what binds
+
+
+def test_path_timing_on_a_straight_joint_move_is_the_trapezoid(arm):
+    # One joint along a straight line, TCP limit out of the way: the optimum is known in closed form.
+    a = arm.home.copy()
+    b = a + np.array([1.2, 0, 0, 0, 0, 0])
+    w = np.array([a, a + (b - a) / 3, a + 2 * (b - a) / 3, b])
+    lim = Limits(arm.max_velocity, arm.max_acceleration, 100.0)
+    traj = topp.plan(arm, w, lim)
+    best = rest_to_rest_time(a, b, arm.max_velocity, arm.max_acceleration)
+    assert best <= traj.duration <= best / np.sqrt(topp.MARGIN) * 1.01
+    _, q, qd, _ = traj.grid(1000.0)
+    assert np.abs(q[:, 1:] - a[1:]).max() < 1e-9  # the other joints stay
+    assert np.abs(qd[:, 0]).max() == pytest.approx(arm.max_velocity[0], rel=1e-3)
 
 
 def test_swarm_is_seeded_and_deterministic(arm, move):

@@ -40,6 +40,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
         "pso_printed_duration_s": plans["pso-printed"].duration,
         "optimum_duration_s": opt,
         "ruckig_duration_s": plans["ruckig"].duration,
+        "topp_duration_s": plans["topp"].duration,
         "conventional_duration_s": plans["conventional"].duration,
         "pso_gap_pct": 100.0 * (plans["pso"].duration / opt - 1.0),
         "pso_iterations_to_1pct": iterations_to(plans["pso"].history, 1.01 * opt),

@@ -77,7 +77,7 @@ class CycleConfig:
     close_s: float = 0.10  # pneumatic actuation times
     open_s: float = 0.08
     push_s: float = 0.15
-    method: str = "ruckig"
+    method: str = "topp"
     max_sigma: float = 0.002  # m: a target whose predicted position is less certain is refused
     max_yaw_sigma: float = math.radians(3)  # the jaws tolerate a turn of 20°; the yaw must be far surer
     yaw_replan: float = math.radians(5)  # a precomputed plan whose target's yaw has since moved this far is redone
@@ -215,7 +215,7 @@ class Cycle:
     def _plan(self, waypoints: np.ndarray, fallback: bool = True) -> tuple[JointTrajectory, float]:
         """A trajectory through the waypoints that is clear of the cell (Collision where none is found); with
         `fallback`, the other planner where the configured one's path would touch."""
-        methods = [self.cc.method] + [m for m in ("ruckig", "pso") if m != self.cc.method and fallback]
+        methods = [self.cc.method] + [m for m in ("topp", "ruckig", "pso") if m != self.cc.method and fallback]
         total, err = 0.0, None
         for m in methods:
             try:

@@ -9,11 +9,11 @@ import numpy as np
 
 from app.kinematics.fk import tool_velocity_batch
 from app.kinematics.model import ArmModel
-from app.planning import poly353, pso, ruckig_backend
+from app.planning import poly353, pso, ruckig_backend, topp
 from app.planning.poly353 import Limits
 from app.planning.trajectory import JointTrajectory
 
-METHODS = ("pso", "pso-printed", "pso-basic", "optimum", "ruckig", "conventional")
+METHODS = ("pso", "pso-printed", "pso-basic", "optimum", "ruckig", "topp", "conventional")
 _SCHEDULE = {"pso": "improved", "pso-printed": "printed", "pso-basic": "basic"}
 
 
@@ -72,6 +72,8 @@ def plan(model: ArmModel, waypoints: np.ndarray, method: str = "pso", limits: Li
         traj = poly353.trajectory(w, times)
     elif method == "conventional":
         _, traj = poly353.stretch_for_tcp(model, w, conventional_times(model, w, limits), limits)
+    elif method == "topp":
+        traj = topp.plan(model, w, limits)
     else:
         traj = ruckig_backend.plan(model, w, limits)
     _check_range(model, traj)

@@ -1,0 +1,193 @@
+"""Time-optimal motion along a joint path under joint velocity, joint acceleration and TCP speed limits.
+
+The joint-space planners (3-5-3, ruckig) meet the TCP speed limit only by slowing the whole motion, yet
+that limit binds only where the tool is fast: they give time away everywhere else. Here the path is fixed
+first, a C² cubic spline in joint space through the four points, and then only its timing s(t) is chosen:
+the time-optimal path parameterisation by reachability analysis (TOPP-RA, Pham & Pham 2018) on a grid of
+the path parameter. With x = ṡ² and u = s̈, every limit is linear in (x, u) at a grid point:
+
+    joint velocity   q'ⱼ² x ≤ vⱼ²              TCP speed   |J q'|² x ≤ v_tcp²
+    joint accel.     −aⱼ ≤ q'ⱼ u + q''ⱼ x ≤ aⱼ  and between grid points x₊ = x + 2 Δs u.
+
+A backward pass finds, per grid point, the interval of x from which the end can still be reached at rest;
+a forward pass then takes the largest u that stays inside them. For a fixed x, joint j allows u in
+[αⱼ + βⱼ x, γⱼ + βⱼ x], so every condition is a set of linear inequalities in x alone, solved in closed
+form. The limits hold at the grid points; between them the acceleration can exceed its limit by about a
+percent, so the profile is computed for slightly lower limits and the result is checked at 1 kHz.
+
+The acceleration is piecewise constant in time (the optimum switches between limits): unlike ruckig's,
+this motion is not jerk-limited.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from app.kinematics.fk import tool_velocity_batch
+from app.kinematics.model import ArmModel
+from app.planning import poly353
+from app.planning.poly353 import Limits
+from app.planning.trajectory import JointTrajectory
+
+STEP = 0.01  # grid spacing of the path parameter (rad of joint-space chord)
+MARGIN = 0.98  # the profile's share of the acceleration limit, for the error between grid points
+
+
+@dataclass(frozen=True)
+class Path:
+    """A joint path q(s): a cubic spline through the waypoints, s the joint-space chord length (rad)."""
+
+    spline: CubicSpline
+
+    @classmethod
+    def through(cls, waypoints: np.ndarray) -> Path:
+        chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1))])
+        if np.any(np.diff(chord) < 1e-9):
+            raise ValueError("two successive waypoints are the same: the path has no direction there")
+        return cls(CubicSpline(chord, waypoints, bc_type="natural", axis=0))
+
+    @property
+    def length(self) -> float:
+        return float(self.spline.x[-1])
+
+    def sample(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """q, q', q'' (M, 6) at path parameters s (M,)."""
+        s = np.clip(np.asarray(s, dtype=float), 0.0, self.length)
+        return self.spline(s), self.spline(s, 1), self.spline(s, 2)
+
+
+@dataclass(frozen=True)
+class Profile:
+    """The timing on the grid: path parameter s, path speed ṡ and time t at each grid point, and the path
+    acceleration u on each interval."""
+
+    s: np.ndarray
+    sd: np.ndarray
+    u: np.ndarray
+    t: np.ndarray
+
+
+def _interval(coef: list[float], rhs: list[float], lo: float, hi: float) -> tuple[float, float]:
+    """[lo, hi] narrowed by every coef·x ≤ rhs."""
+    for c, r in zip(coef, rhs, strict=True):
+        if c > 1e-12:
+            hi = min(hi, r / c)
+        elif c < -1e-12:
+            lo = max(lo, r / c)
+        elif r < 0:
+            return math.inf, -math.inf
+    return lo, hi
+
+
+def profile(s: np.ndarray, dq: np.ndarray, ddq: np.ndarray, tcp_gain: np.ndarray, limits: Limits) -> Profile:
+    """The time-optimal rest-to-rest timing along a path sampled at s (N,): dq = q'(s), ddq = q''(s)
+    (N, 6), tcp_gain = |J(q) q'(s)| (N,). ValueError where the path cannot be followed within the limits."""
+    n = s.size
+    a = limits.acceleration
+    moving = np.abs(dq) >= 1e-9
+    safe = np.where(moving, dq, 1.0)
+    gamma = np.where(moving, a / np.abs(safe), np.inf)
+    beta = np.where(moving, -ddq / safe, 0.0)
+    with np.errstate(divide="ignore"):
+        xmax = np.minimum(np.min((limits.velocity / np.abs(dq)) ** 2, axis=1), (limits.tcp_speed / tcp_gain) ** 2)
+        # A joint at a standstill on the path: its acceleration is q'' x alone.
+        xmax = np.minimum(xmax, np.where(moving, np.inf, a / np.abs(ddq)).min(axis=1))
+    # Every joint's u interval overlaps every other's: (βⱼ − βₖ) x ≤ γₖ + γⱼ.
+    both = moving[:, :, None] & moving[:, None, :]
+    pc = np.where(both, beta[:, :, None] - beta[:, None, :], 0.0).reshape(n, 36)
+    pr = np.where(both, gamma[:, None, :] + gamma[:, :, None], 1.0).reshape(n, 36)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = pr / pc
+    xmax = np.minimum(xmax, np.where(pc > 1e-12, ratio, np.inf).min(axis=1))
+    ds = np.diff(s).tolist()
+    cols = [np.flatnonzero(m).tolist() for m in moving]
+    g, b = gamma.tolist(), beta.tolist()
+
+    lo, hi = [0.0] * n, [0.0] * n  # at rest at the end
+    for i in range(n - 2, -1, -1):
+        d2 = 2.0 * ds[i]
+        # Some u in every joint's interval takes x into the next point's [lo₊, hi₊]:
+        # −γⱼ + βⱼ x ≤ (hi₊ − x)/2Δ  and  (lo₊ − x)/2Δ ≤ γⱼ + βⱼ x.
+        coef = [d2 * b[i][j] + 1.0 for j in cols[i]]
+        rhs = [hi[i + 1] + d2 * g[i][j] for j in cols[i]]
+        coef += [-c for c in coef]
+        rhs += [d2 * g[i][j] - lo[i + 1] for j in cols[i]]
+        lo[i], hi[i] = _interval(coef, rhs, 0.0, float(xmax[i]))
+        if hi[i] < lo[i] - 1e-12:
+            raise ValueError(f"the path cannot be followed within the limits at s = {s[i]:.4f} of {s[-1]:.4f}")
+    if lo[0] > 1e-12:
+        raise ValueError("the path cannot start at rest within the limits")
+
+    x, u = [0.0] * n, [0.0] * (n - 1)
+    for i in range(n - 1):
+        d2 = 2.0 * ds[i]
+        top = min([(hi[i + 1] - x[i]) / d2] + [g[i][j] + b[i][j] * x[i] for j in cols[i]])
+        x[i + 1] = min(max(x[i] + d2 * top, lo[i + 1], 0.0), hi[i + 1])
+        u[i] = (x[i + 1] - x[i]) / d2
+    sd = np.sqrt(np.maximum(x, 0.0))
+    pair = sd[:-1] + sd[1:]
+    if np.any(pair <= 0.0):
+        raise ValueError("the path stalls: the limits allow no speed along part of it")
+    t = np.concatenate([[0.0], np.cumsum(2.0 * np.diff(s) / pair)])
+    return Profile(s, sd, np.array(u), t)
+
+
+@dataclass(frozen=True)
+class RetimedSegment:
+    """A path played with a timing profile."""
+
+    path: Path
+    prof: Profile
+    duration: float
+
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        p = self.prof
+        t = np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
+        i = np.clip(np.searchsorted(p.t, t, side="right") - 1, 0, p.u.size - 1)
+        tau = t - p.t[i]
+        s = p.s[i] + p.sd[i] * tau + 0.5 * p.u[i] * tau**2
+        sd = np.maximum(p.sd[i] + p.u[i] * tau, 0.0)
+        q, dq, ddq = self.path.sample(s)
+        return q, dq * sd[:, None], dq * p.u[i][:, None] + ddq * (sd**2)[:, None]
+
+
+def retime(model: ArmModel, path: Path, limits: Limits, step: float = STEP) -> JointTrajectory:
+    """The path, time-optimal under the limits on a grid of about `step`, at rest at both ends: one segment
+    per spline piece, so the trajectory's segment starts are the times it passes the waypoints."""
+    knots = path.spline.x
+    pieces = [np.linspace(a, b, max(int(np.ceil((b - a) / step)), 2) + 1)
+              for a, b in zip(knots[:-1], knots[1:], strict=True)]
+    s = np.concatenate([pieces[0]] + [p[1:] for p in pieces[1:]])
+    q, dq, ddq = path.sample(s)
+    gain = np.linalg.norm(tool_velocity_batch(model, q, dq), axis=1)
+    prof = profile(s, dq, ddq, gain, limits)
+    ends = np.cumsum([0] + [p.size - 1 for p in pieces])
+    segs = []
+    for i0, i1 in zip(ends[:-1], ends[1:], strict=True):
+        part = Profile(prof.s[i0:i1 + 1], prof.sd[i0:i1 + 1], prof.u[i0:i1], prof.t[i0:i1 + 1] - prof.t[i0])
+        segs.append(RetimedSegment(path, part, float(part.t[-1])))
+    return JointTrajectory(tuple(segs))
+
+
+def plan(model: ArmModel, waypoints: np.ndarray, limits: Limits | None = None,
+         rate: float = 1000.0) -> JointTrajectory:
+    """The fastest motion along the spline through the 4 waypoints, at rest at both ends, within every
+    limit at `rate` Hz."""
+    limits = Limits.of(model) if limits is None else limits
+    w = poly353.validate(model, waypoints, limits)
+    path = Path.through(w)
+    share = np.array([1.0, MARGIN, 1.0])  # of the velocity, acceleration and TCP speed limits
+    for _ in range(5):
+        inner = Limits(limits.velocity * share[0], limits.acceleration * share[1], limits.tcp_speed * share[2])
+        traj = retime(model, path, inner)
+        _, q, qd, qdd = traj.grid(rate)
+        over = np.array([np.max(np.abs(qd) / limits.velocity), np.max(np.abs(qdd) / limits.acceleration),
+                         np.linalg.norm(tool_velocity_batch(model, q, qd), axis=1).max() / limits.tcp_speed])
+        if np.all(over <= 1.0 + 1e-9):
+            return traj
+        share = np.where(over > 1.0, share * 0.998 / over, share)
+    raise ValueError("topp: could not keep the limits between grid points")
