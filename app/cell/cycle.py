@@ -85,6 +85,21 @@ class CycleConfig:
     intercept_iterations: int = 3
 
 
+@dataclass(frozen=True)
+class Choice:
+    """A target and the approach to it: leaving q_from at t_leave, the jaws close on the cutting at xyz."""
+
+    track: TrackState
+    traj: JointTrajectory
+    grasp: np.ndarray  # the grasp pose T_base_tool
+    q_grasp: np.ndarray
+    plan_s: float
+    stem_length: float
+    xyz: np.ndarray
+    q_from: np.ndarray
+    t_leave: float
+
+
 @dataclass
 class CuttingRecord:
     track: int
@@ -128,7 +143,7 @@ class Cycle:
         self._cells = layout.tray_cells(cfg)
         self._alpha = self._inclinations()
         self._deadline = 0.0
-        self._next: tuple | None = None  # (track, traj, grasp pose, q_grasp, plan_s, stem_length)
+        self._next: Choice | None = None
         self._cur: CuttingRecord | None = None
         self._cur_cell: int | None = None
         self._taken: set[int] = set()
@@ -252,43 +267,48 @@ class Cycle:
             return False
         return True
 
-    def choose(self, now: float, q_from: np.ndarray, t_leave: float) -> tuple | None:
+    def choose(self, now: float, q_from: np.ndarray, t_leave: float) -> Choice | None:
         """The next target and its approach trajectory, leaving q_from at t_leave: the first confirmed,
         certain, reachable track whose intercept lies in the pick zone. A function of the tracks, q_from
         and t_leave only, so a replay asks it again with the recorded ones."""
-        bx, by, bh = self.cfg.belt.pick_x, self.cfg.belt.pick_y, self.cfg.belt.height
+        bx = self.cfg.belt.pick_x
         cands = [t for t in self.tracker.tracks()
                  if t.confirmed and t.ident not in self._taken and math.isfinite(t.yaw)
                  and t.yaw_sigma <= self.cc.max_yaw_sigma]
         # Most downstream first: it leaves the zone first.
         cands.sort(key=lambda t: -float(t.xy @ np.array([1.0, 0.0])))
-        c = self.cc
         for t in cands:
             # Cheap checks before any planning: in the zone and certain enough a typical approach later.
             guess = self.tracker.predict(t.ident, t_leave + 1.2)
-            if guess.position_sigma > c.max_sigma or not (bx[0] <= guess.xy[0] <= bx[1]):
+            if guess.position_sigma > self.cc.max_sigma or not (bx[0] <= guess.xy[0] <= bx[1]):
                 log.debug("track %d not yet: %.1f mm, x %.3f", t.ident, 1000 * guess.position_sigma, guess.xy[0])
                 continue
             try:
-                arrive = t_leave + 1.5
-                total_plan = 0.0
-                for _ in range(c.intercept_iterations):
-                    pred = self.tracker.predict(t.ident, arrive)
-                    if pred.position_sigma > c.max_sigma:
-                        raise ValueError(f"uncertain: {1000 * pred.position_sigma:.1f} mm at +{arrive - now:.2f} s")
-                    if not (bx[0] <= pred.xy[0] <= bx[1] and by[0] <= pred.xy[1] <= by[1]):
-                        raise ValueError("outside the pick zone")
-                    xyz = np.array([pred.xy[0], pred.xy[1], bh + (pred.z - bh)])
-                    grasp = layout.grasp_pose(pred.yaw, xyz)
-                    traj, q_g, ps = self._approach(q_from, grasp)
-                    total_plan += ps
-                    arrive = t_leave + traj.duration
-                length = t.stem_length if math.isfinite(t.stem_length) else self.cfg.insertion.grip_to_stem_end
-                return (t, traj, grasp, q_g, total_plan, length, xyz, q_from, t_leave)
+                return self._intercept(t, q_from, t_leave, now)
             except (ValueError, ik.Unreachable, ik.OutOfLimits) as e:
                 log.debug("track %d refused: %s", t.ident, e)
-                continue
         return None
+
+    def _intercept(self, t: TrackState, q_from: np.ndarray, t_leave: float, now: float) -> Choice:
+        """The approach that meets track t where it will be when the gripper arrives (ValueError where that
+        lies outside the pick zone or is not certain enough)."""
+        bx, by, bh = self.cfg.belt.pick_x, self.cfg.belt.pick_y, self.cfg.belt.height
+        c = self.cc
+        arrive = t_leave + 1.5
+        total_plan = 0.0
+        for _ in range(c.intercept_iterations):
+            pred = self.tracker.predict(t.ident, arrive)
+            if pred.position_sigma > c.max_sigma:
+                raise ValueError(f"uncertain: {1000 * pred.position_sigma:.1f} mm at +{arrive - now:.2f} s")
+            if not (bx[0] <= pred.xy[0] <= bx[1] and by[0] <= pred.xy[1] <= by[1]):
+                raise ValueError("outside the pick zone")
+            xyz = np.array([pred.xy[0], pred.xy[1], bh + (pred.z - bh)])
+            grasp = layout.grasp_pose(pred.yaw, xyz)
+            traj, q_g, ps = self._approach(q_from, grasp)
+            total_plan += ps
+            arrive = t_leave + traj.duration
+        length = t.stem_length if math.isfinite(t.stem_length) else self.cfg.insertion.grip_to_stem_end
+        return Choice(t, traj, grasp, q_g, total_plan, length, xyz, q_from, t_leave)
 
     def _approach(self, q_from: np.ndarray, grasp: np.ndarray) -> tuple[JointTrajectory, np.ndarray, float]:
         """From the insertion pose, up along the stem, over the target and down to the grasp pose; through
@@ -379,7 +399,7 @@ class Cycle:
             return
         nxt = self._next
         if nxt is not None:
-            lead = nxt[-1] - now
+            lead = nxt.t_leave - now
             if lead > 0.5 * self.model_period:  # planned to leave a little later: the cutting is not there yet
                 self.phase, self.waiting = "wait", ""
                 return
@@ -389,7 +409,7 @@ class Cycle:
                     self._fresh_lead = min(2 * self._fresh_lead, 0.5)
                     log.warning("planning took longer than %.0f ms; allowing %.0f ms", 1e3 * self._fresh_lead / 2,
                                 1e3 * self._fresh_lead)
-            elif not self._still_valid(nxt[0], now):
+            elif not self._still_valid(nxt.track, now):
                 nxt = None  # the track's yaw has moved since it was planned: plan again
         self._next = None
         if nxt is None:
@@ -404,23 +424,23 @@ class Cycle:
             self.waiting = "" if self._next is not None else "no target"
             return
         self.waiting = ""
-        t, traj, grasp, q_g, ps, length, xyz, q_chosen, t_leave = nxt
+        t = nxt.track
         try:
             cell = self.book.reserve()
         except TrayFull:
             self.waiting = "tray full: waiting for tray-replaced"
             return
         self._taken.add(t.ident)
-        self._cur = CuttingRecord(track=t.ident, cell=cell, t_start=now, target_xyz=xyz.tolist(),
-                                  stem_length=length, plan_s=[ps])
+        self._cur = CuttingRecord(track=t.ident, cell=cell, t_start=now, target_xyz=nxt.xyz.tolist(),
+                                  stem_length=nxt.stem_length, plan_s=[nxt.plan_s])
         self._cur_cell = cell
         self._cur_lb_from = q_from
-        self._go(traj, now)
+        self._go(nxt.traj, now)
         self.phase = "approach"
-        self.sink.target(now, {"track": t.ident, "cell": cell, "xyz": xyz.tolist(), "yaw": float(t.yaw),
-                               "arrive_s": now + traj.duration, "stem_length": length,
+        self.sink.target(now, {"track": t.ident, "cell": cell, "xyz": nxt.xyz.tolist(), "yaw": float(t.yaw),
+                               "arrive_s": now + nxt.traj.duration, "stem_length": nxt.stem_length,
                                # what the choice was made from, for a replay to ask it again
-                               "leave_s": t_leave, "q_from": q_chosen.tolist(), "tracks_stamp": t.stamp})
+                               "leave_s": nxt.t_leave, "q_from": nxt.q_from.tolist(), "tracks_stamp": t.stamp})
 
     def _grasped(self, now: float) -> None:
         rec = self._cur

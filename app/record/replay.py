@@ -215,9 +215,9 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
             row = {"stamp": t["stamp"], "cell": t.get("cell"), "recorded_track": t["track"],
                    "recorded_xyz": t["xyz"], "replayed_track": None, "replayed_xyz": None, "error_m": None}
             if got is not None:
-                xyz = [float(v) for v in got[6]]
-                taken.add(got[0].ident)
-                row.update(replayed_track=got[0].ident, replayed_xyz=xyz,
+                xyz = [float(v) for v in got.xyz]
+                taken.add(got.track.ident)
+                row.update(replayed_track=got.track.ident, replayed_xyz=xyz,
                            error_m=float(np.linalg.norm(np.array(xyz) - np.array(t["xyz"]))))
             target_rows.append(row)
 
