@@ -197,7 +197,7 @@ class SimCell:
 
     def report(self) -> dict:
         self.world.advance(self.t)
-        return report(self.cycle.records, self.arm.results, self.cfg, self.world.t)
+        return report(self.cycle.records, self.arm.results, self.cfg, self.world.t, self.world.fell_off)
 
     def close(self) -> None:
         self.arm.close()
@@ -220,7 +220,8 @@ def run(cfg: CellConfig, detector, sc: SimConfig, workdir: Path, progress: bool 
     return cell.report()
 
 
-def report(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, t_end: float) -> dict:
+def report(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, t_end: float,
+           passed: int = 0) -> dict:
     done = [r for r in records if r.outcome == "planted"]
     n = len(records)
     ends = [r.t_end for r in done]
@@ -259,6 +260,8 @@ def report(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, t
         "lower_bound_s": float(np.mean(lb)) if lb else math.nan,
         "planted": len(done),
         "handled": n,
+        # Cuttings the belt carried past the pick zone unpicked (the cell was busy or not sure of them).
+        "passed_unpicked": passed,
         "sim_time_s": t_end,
         "depths_mm": [1000 * r["depth_m"] for r in results],
     }
