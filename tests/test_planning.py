@@ -90,6 +90,16 @@ def test_path_timing_on_a_straight_joint_move_is_the_trapezoid(arm):
     assert np.abs(qd[:, 0]).max() == pytest.approx(arm.max_velocity[0], rel=1e-3)
 
 
+def test_path_timing_holds_the_limits_where_the_path_doubles_back(arm, move):
+    # There |q'| is small and the acceleration changes fast along the path: held at both ends of each grid
+    # interval, it stays within the limit even sampled far finer than the control loop.
+    w = np.array([move[0], move[3], move[0] + 0.2 * (move[3] - move[0]), move[3]])
+    traj = topp.plan(arm, w)
+    _, _, qd, qdd = traj.grid(20000.0)
+    assert np.max(np.abs(qdd) / arm.max_acceleration) <= 1 + TOL
+    assert np.max(np.abs(qd) / arm.max_velocity) <= 1 + TOL
+
+
 def test_swarm_is_seeded_and_deterministic(arm, move):
     a = pso.swarm(arm, move, settings=pso.SwarmSettings(iterations=30, seed=3))
     b = pso.swarm(arm, move, settings=pso.SwarmSettings(iterations=30, seed=3))

@@ -9,11 +9,11 @@ the path parameter. With x = ṡ² and u = s̈, every limit is linear in (x, u) 
     joint velocity   q'ⱼ² x ≤ vⱼ²              TCP speed   |J q'|² x ≤ v_tcp²
     joint accel.     −aⱼ ≤ q'ⱼ u + q''ⱼ x ≤ aⱼ  and between grid points x₊ = x + 2 Δs u.
 
-A backward pass finds, per grid point, the interval of x from which the end can still be reached at rest;
-a forward pass then takes the largest u that stays inside them. For a fixed x, joint j allows u in
-[αⱼ + βⱼ x, γⱼ + βⱼ x], so every condition is a set of linear inequalities in x alone, solved in closed
-form. The limits hold at the grid points; between them the acceleration can exceed its limit by about a
-percent, so the profile is computed for slightly lower limits and the result is checked at 1 kHz.
+A backward pass finds, per grid point, the largest x from which the end can still be reached at rest; a
+forward pass then takes the largest u that stays below them. For a fixed x, each acceleration term allows u
+in [−γ + β x, γ + β x], so every condition is a set of linear inequalities in x alone, solved in closed
+form. The acceleration is held at both ends of every interval; inside them it can exceed its limit by
+about a percent, so the profile is computed for slightly lower limits and the result is checked at 1 kHz.
 
 The acceleration is piecewise constant in time (the optimum switches between limits): unlike ruckig's,
 this motion is not jerk-limited.
@@ -34,7 +34,7 @@ from app.planning.poly353 import Limits
 from app.planning.trajectory import JointTrajectory
 
 STEP = 0.01  # grid spacing of the path parameter (rad of joint-space chord)
-MARGIN = 0.98  # the profile's share of the acceleration limit, for the error between grid points
+MARGIN = 0.995  # the profile's share of the acceleration limit, for the error between grid points
 
 
 @dataclass(frozen=True)
@@ -45,9 +45,13 @@ class Path:
 
     @classmethod
     def through(cls, waypoints: np.ndarray) -> Path:
-        chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1))])
-        if np.any(np.diff(chord) < 1e-9):
-            raise ValueError("two successive waypoints are the same: the path has no direction there")
+        steps = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
+        same = np.flatnonzero(steps <= 1e-9 * max(float(steps.sum()), 1e-300))
+        if same.size:
+            names = ["start"] + [f"via {k}" for k in range(1, len(waypoints) - 1)] + ["goal"]
+            i = int(same[0])
+            raise ValueError(f"{names[i + 1]} is the same as {names[i]}: the path has no direction there")
+        chord = np.concatenate([[0.0], np.cumsum(steps)])
         return cls(CubicSpline(chord, waypoints, bc_type="natural", axis=0))
 
     @property
@@ -71,68 +75,70 @@ class Profile:
     t: np.ndarray
 
 
-def _interval(coef: list[float], rhs: list[float], lo: float, hi: float) -> tuple[float, float]:
-    """[lo, hi] narrowed by every coef·x ≤ rhs."""
+def _upper(coef: list[float], rhs: list[float], hi: float) -> float:
+    """The largest x ≤ hi with every coef·x ≤ rhs (−inf where none; x ≥ 0 is checked by the caller)."""
     for c, r in zip(coef, rhs, strict=True):
         if c > 1e-12:
             hi = min(hi, r / c)
         elif c < -1e-12:
-            lo = max(lo, r / c)
+            if r / c > hi:
+                return -math.inf
         elif r < 0:
-            return math.inf, -math.inf
-    return lo, hi
+            return -math.inf
+    return hi
 
 
 def profile(s: np.ndarray, dq: np.ndarray, ddq: np.ndarray, tcp_gain: np.ndarray, limits: Limits) -> Profile:
     """The time-optimal rest-to-rest timing along a path sampled at s (N,): dq = q'(s), ddq = q''(s)
     (N, 6), tcp_gain = |J(q) q'(s)| (N,). ValueError where the path cannot be followed within the limits."""
     n = s.size
-    a = limits.acceleration
-    moving = np.abs(dq) >= 1e-9
-    safe = np.where(moving, dq, 1.0)
+    ds = np.diff(s)
+    a = np.tile(limits.acceleration, 2)
+    # On interval i the acceleration is held at both ends: q'ᵢ u + q''ᵢ x at its start, and at its end, with
+    # x₊ = x + 2Δu, (q'₊ + 2Δ q''₊) u + q''₊ x; else it runs over where the path turns sharply (|q'| small).
+    lead = np.concatenate([dq[:-1], dq[1:] + 2.0 * ds[:, None] * ddq[1:]], axis=1)  # (N−1, 12)
+    curv = np.concatenate([ddq[:-1], ddq[1:]], axis=1)
+    moving = np.abs(lead) >= 1e-9
+    safe = np.where(moving, lead, 1.0)
     gamma = np.where(moving, a / np.abs(safe), np.inf)
-    beta = np.where(moving, -ddq / safe, 0.0)
-    with np.errstate(divide="ignore"):
-        xmax = np.minimum(np.min((limits.velocity / np.abs(dq)) ** 2, axis=1), (limits.tcp_speed / tcp_gain) ** 2)
-        # A joint at a standstill on the path: its acceleration is q'' x alone.
-        xmax = np.minimum(xmax, np.where(moving, np.inf, a / np.abs(ddq)).min(axis=1))
-    # Every joint's u interval overlaps every other's: (βⱼ − βₖ) x ≤ γₖ + γⱼ.
-    both = moving[:, :, None] & moving[:, None, :]
-    pc = np.where(both, beta[:, :, None] - beta[:, None, :], 0.0).reshape(n, 36)
-    pr = np.where(both, gamma[:, None, :] + gamma[:, :, None], 1.0).reshape(n, 36)
+    beta = np.where(moving, -curv / safe, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = pr / pc
-    xmax = np.minimum(xmax, np.where(pc > 1e-12, ratio, np.inf).min(axis=1))
-    ds = np.diff(s).tolist()
+        xmax = np.minimum(np.min((limits.velocity / np.abs(dq)) ** 2, axis=1), (limits.tcp_speed / tcp_gain) ** 2)
+        # Where a term has no u in it, its acceleration is the curvature's alone: |q''| x ≤ a.
+        cap = np.where(moving, np.inf, a / np.abs(curv)).min(axis=1)
+        # Every term's u interval overlaps every other's: (βⱼ − βₖ) x ≤ γⱼ + γₖ.
+        both = moving[:, :, None] & moving[:, None, :]
+        pc = np.where(both, beta[:, :, None] - beta[:, None, :], 0.0).reshape(n - 1, -1)
+        pr = np.where(both, gamma[:, :, None] + gamma[:, None, :], 1.0).reshape(n - 1, -1)
+        cap = np.minimum(cap, np.where(pc > 1e-12, pr / pc, np.inf).min(axis=1))
+    xmax[:-1] = np.minimum(xmax[:-1], cap)
     cols = [np.flatnonzero(m).tolist() for m in moving]
-    g, b = gamma.tolist(), beta.tolist()
+    g, b, d = gamma.tolist(), beta.tolist(), ds.tolist()
 
-    lo, hi = [0.0] * n, [0.0] * n  # at rest at the end
+    # Backward: the largest x at each point from which the end is reached at rest (x = u = 0 is always
+    # within these limits, so the smallest is 0). Some u in every term's interval [−γ + βx, γ + βx] keeps
+    # 0 ≤ x + 2Δu ≤ hi₊:  (2Δβ + 1) x ≤ hi₊ + 2Δγ  and  −(2Δβ + 1) x ≤ 2Δγ.
+    hi = [0.0] * n
     for i in range(n - 2, -1, -1):
-        d2 = 2.0 * ds[i]
-        # Some u in every joint's interval takes x into the next point's [lo₊, hi₊]:
-        # −γⱼ + βⱼ x ≤ (hi₊ − x)/2Δ  and  (lo₊ − x)/2Δ ≤ γⱼ + βⱼ x.
+        d2 = 2.0 * d[i]
         coef = [d2 * b[i][j] + 1.0 for j in cols[i]]
-        rhs = [hi[i + 1] + d2 * g[i][j] for j in cols[i]]
-        coef += [-c for c in coef]
-        rhs += [d2 * g[i][j] - lo[i + 1] for j in cols[i]]
-        lo[i], hi[i] = _interval(coef, rhs, 0.0, float(xmax[i]))
-        if hi[i] < lo[i] - 1e-12:
+        rhs = [hi[i + 1] + d2 * g[i][j] for j in cols[i]] + [d2 * g[i][j] for j in cols[i]]
+        hi[i] = _upper(coef + [-c for c in coef], rhs, float(xmax[i]))
+        if hi[i] < 0.0:
             raise ValueError(f"the path cannot be followed within the limits at s = {s[i]:.4f} of {s[-1]:.4f}")
-    if lo[0] > 1e-12:
-        raise ValueError("the path cannot start at rest within the limits")
 
+    # Forward: the largest u that stays within the limits and inside the next point's set.
     x, u = [0.0] * n, [0.0] * (n - 1)
     for i in range(n - 1):
-        d2 = 2.0 * ds[i]
+        d2 = 2.0 * d[i]
         top = min([(hi[i + 1] - x[i]) / d2] + [g[i][j] + b[i][j] * x[i] for j in cols[i]])
-        x[i + 1] = min(max(x[i] + d2 * top, lo[i + 1], 0.0), hi[i + 1])
+        x[i + 1] = min(max(x[i] + d2 * top, 0.0), hi[i + 1])
         u[i] = (x[i + 1] - x[i]) / d2
-    sd = np.sqrt(np.maximum(x, 0.0))
+    sd = np.sqrt(np.asarray(x))
     pair = sd[:-1] + sd[1:]
     if np.any(pair <= 0.0):
         raise ValueError("the path stalls: the limits allow no speed along part of it")
-    t = np.concatenate([[0.0], np.cumsum(2.0 * np.diff(s) / pair)])
+    t = np.concatenate([[0.0], np.cumsum(2.0 * ds / pair)])
     return Profile(s, sd, np.array(u), t)
 
 
@@ -189,5 +195,5 @@ def plan(model: ArmModel, waypoints: np.ndarray, limits: Limits | None = None,
                          np.linalg.norm(tool_velocity_batch(model, q, qd), axis=1).max() / limits.tcp_speed])
         if np.all(over <= 1.0 + 1e-9):
             return traj
-        share = np.where(over > 1.0, share * 0.998 / over, share)
+        share = np.where(over > 1.0, share * 0.9995 / over, share)
     raise ValueError("topp: could not keep the limits between grid points")
