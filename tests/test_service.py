@@ -253,6 +253,11 @@ def test_config_check_passes_the_shipped_file_and_names_a_bad_key(tmp_path, caps
     bad.write_text(shipped.read_text().replace('# calibration = "camera.yaml"', 'calibration = "nowhere.yaml"'))
     assert main(["config", "check", str(bad)]) == 2
     assert "nowhere.yaml" in capsys.readouterr().err
+    bad.write_text(shipped.read_text().replace('planner = "topp"', 'planner = "fastest"'))
+    assert main(["config", "check", str(bad)]) == 2
+    assert "motion.planner" in capsys.readouterr().err
+    assert main(["config", "check", str(shipped)]) == 0
+    assert "a typo" not in capsys.readouterr().err  # every shipped section is read by some part
 
 
 def test_hardware_mode_without_the_camera_fails_in_one_line(tmp_path):

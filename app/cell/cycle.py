@@ -23,7 +23,7 @@ import numpy as np
 
 from app import layout
 from app.cell.traybook import TrayBook, TrayFull
-from app.config import CellConfig
+from app.config import CellConfig, ConfigError
 from app.kinematics import ik
 from app.kinematics.fk import fk
 from app.kinematics.model import ArmModel
@@ -36,6 +36,7 @@ from app.record.sink import NullSink, Sink
 log = logging.getLogger("cell")
 
 IDLE, HOMING, RUNNING, PAUSED, STOPPING, FAULT = "idle", "homing", "running", "paused", "stopping", "fault"
+PLANNERS = ("topp", "ruckig", "pso")  # what motion.planner may name; the others stand by where it touches
 # Via points at these multiples of the configured heights, in turn, where the lower ones' path would touch
 # the cell: a higher detour with the time-optimal planner is shorter than the other planner's path.
 CLEARANCES = (1.0, 2.0, 3.0)
@@ -83,6 +84,17 @@ class CycleConfig:
     yaw_replan: float = math.radians(5)  # a precomputed plan whose target's yaw has since moved this far is redone
     plan_compute_s: float = 0.05  # s a choice and its plan take on the target device, when made at the start
     intercept_iterations: int = 3
+
+    @classmethod
+    def from_config(cls, cfg: CellConfig) -> CycleConfig:
+        """The [motion] table of the cell configuration; the defaults where it has none."""
+        if "motion" not in cfg.tables:
+            return cls()
+        r = cfg.section("motion")
+        method = r.string("planner") if r.has("planner") else cls.method
+        if method not in PLANNERS:
+            raise ConfigError(cfg.path, "motion.planner", f"one of {', '.join(PLANNERS)}", method)
+        return cls(method=method)
 
 
 @dataclass(frozen=True)
@@ -230,7 +242,7 @@ class Cycle:
     def _plan(self, waypoints: np.ndarray, fallback: bool = True) -> tuple[JointTrajectory, float]:
         """A trajectory through the waypoints that is clear of the cell (Collision where none is found); with
         `fallback`, the other planner where the configured one's path would touch."""
-        methods = [self.cc.method] + [m for m in ("topp", "ruckig", "pso") if m != self.cc.method and fallback]
+        methods = [self.cc.method] + [m for m in PLANNERS if m != self.cc.method and fallback]
         total, err = 0.0, None
         for m in methods:
             try:

@@ -7,11 +7,14 @@ import sys
 from pathlib import Path
 
 from app import calibration, config
+from app.cell.cycle import CycleConfig
 from app.control.settings import ControlSettings
+from app.record.recorder import RecordingSettings
 from app.service import settings as service_settings
 
 # Sections some part of the cell reads; another one is most likely a typo and is named on stderr.
-KNOWN_SECTIONS = ("arm", "tool", "layout", "insertion", "bus", "valves", "control", "service", "camera")
+KNOWN_SECTIONS = ("arm", "tool", "layout", "insertion", "motion", "bus", "valves", "control", "service", "camera",
+                  "recording")
 
 
 def check(path: Path | str) -> str:
@@ -19,12 +22,14 @@ def check(path: Path | str) -> str:
     cfg = config.load(path)  # arm, tool, layout, insertion
     control = ControlSettings.from_config(cfg)  # bus, valves, control
     svc = service_settings.from_config(cfg)  # service, camera
+    cycle = CycleConfig.from_config(cfg)  # motion
+    RecordingSettings.from_config(cfg)  # recording
     calibration.load_camera(svc.camera_calibration)
     calibration.load_handeye(svc.handeye)
     for name in cfg.tables:
         if name not in KNOWN_SECTIONS:
             print(f"{path}: section [{name}] is read by no part of the cell (a typo?)", file=sys.stderr)
     b = control.bus
-    return (f"{path}: ok: mode {svc.mode}; bus {b.interface} {b.channel} at {b.bitrate} bit/s, "
+    return (f"{path}: ok: mode {svc.mode}; planner {cycle.method}; bus {b.interface} {b.channel} at {b.bitrate} bit/s, "
             f"SYNC {b.period * 1e3:g} ms; valves {control.valves.backend}; socket {svc.socket}; "
             f"data {svc.data_dir}")

@@ -172,8 +172,8 @@ class HardwareCell:
         self.tracker = Tracker(TrackerConfig(belt_speed_prior=cfg.belt.speed))
         localizer = Localizer(source.camera, he.T_base_camera, LocalizerConfig(cfg.belt.height))
         self.book = TrayBook.open(settings.data_dir / "traybook.json", cfg.tray.rows * cfg.tray.cols)
-        self.cycle = Cycle(cfg, model, LoopArm(self.loop), self.tracker, self.book, CycleConfig(), sink=sink,
-                           geometry=CellGeometry(cfg, model, he.T_base_camera))
+        self.cycle = Cycle(cfg, model, LoopArm(self.loop), self.tracker, self.book, CycleConfig.from_config(cfg),
+                           sink=sink, geometry=CellGeometry(cfg, model, he.T_base_camera))
         self.cycle.model_period = self.period
         self.perception = Perception(source, detector, localizer, sink)
         self.perception.start()

@@ -155,8 +155,8 @@ class SimCell:
         if fresh and book_path.exists():
             book_path.unlink()
         self.book = TrayBook.open(book_path, cfg.tray.rows * cfg.tray.cols)
-        self.cycle = Cycle(cfg, self.model, self.arm, self.tracker, self.book, CycleConfig(), sink=self.sink,
-                           geometry=CellGeometry(cfg, self.model, self.T_base_camera))
+        self.cycle = Cycle(cfg, self.model, self.arm, self.tracker, self.book, CycleConfig.from_config(cfg),
+                           sink=self.sink, geometry=CellGeometry(cfg, self.model, self.T_base_camera))
         self.period = self.arm.rig.settings.period  # the twin's time steps are the control loop's cycles
         self._next_frame = 0.0
         self._pending: list = []
