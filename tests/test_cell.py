@@ -3,6 +3,7 @@ localiser, tracker, IK and planner against the twin."""
 
 import json
 import math
+from dataclasses import replace
 
 import pytest
 
@@ -37,6 +38,15 @@ def test_a_short_run_sticks_its_cuttings(short_run):
 def test_the_same_seed_gives_the_same_report(short_run, detector, tmp_path):
     again = cell.run(config.load(), detector, cell.SimConfig(cuttings=2, seed=3), tmp_path, progress=False)
     assert json.dumps(again, sort_keys=True) == json.dumps(short_run, sort_keys=True)  # NaN-safe equality
+
+
+def test_a_stopped_belt_is_served_by_hand_and_its_cuttings_stuck(detector, tmp_path):
+    # The paper's own set-up: the belt still, a cutting laid in the pick zone each time the last was taken.
+    cfg = config.load()
+    still = replace(cfg, belt=replace(cfg.belt, speed=0.0))
+    rep = cell.run(still, detector, cell.SimConfig(cuttings=2, seed=3, time_limit=60.0), tmp_path, progress=False)
+    assert rep["handled"] == 2 and rep["planted"] == 2 and rep["passed_unpicked"] == 0
+    assert max(rep["grasp_err_mm"].values()) < 3.0
 
 
 def test_a_cutting_that_falls_from_the_gripper_is_counted_and_the_cell_goes_on(detector, tmp_path):

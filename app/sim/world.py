@@ -43,6 +43,9 @@ class WorldConfig:
     incline_sigma: float = math.radians(1.5)
     drop_probability: float = 0.002  # a cutting slipping from closed jaws during the transfer
     end_x: float = 0.45  # cuttings past this fall off the belt's end
+    # s: with the belt stopped (speed 0), a person lays the next cutting in the pick zone this long after the
+    # arm took the last one
+    restock_s: float = 1.0
 
 
 @dataclass
@@ -64,6 +67,7 @@ class World:
     fell_off: int = 0
     _next_feed: float = 0.0
     _feed_left: int = 0
+    _empty_since: float | None = None
 
     def feed(self, n: int) -> None:
         """Ask the feeder for n more cuttings, one every feed_interval from now."""
@@ -74,7 +78,9 @@ class World:
         """Lay cuttings as if the feeder had been running: spaced along the belt from the feeder up to until_x,
         the most downstream first."""
         spacing = self.wc.belt_speed * self.wc.feed_interval
-        if spacing <= 0:
+        if spacing <= 0:  # a stopped belt: the first cutting is laid in the pick zone
+            self._feed_left += 1
+            self._lay(self.t, in_zone=True)
             return
         n = int((until_x - self.wc.feed_x) / spacing)
         for k in range(n, 0, -1):
@@ -86,7 +92,18 @@ class World:
         self._next_feed = self.t + self.wc.feed_interval
 
     def advance(self, t: float) -> None:
-        """Move the belt to time t, feeding as scheduled; cuttings past the belt's end fall off."""
+        """Move the belt to time t, feeding as scheduled; cuttings past the belt's end fall off. A stopped
+        belt gets its cuttings by hand, one at a time in the pick zone, once the last one has been taken."""
+        if self.wc.belt_speed <= 0:
+            if self.on_belt or not self._feed_left:
+                self._empty_since = None
+            elif self._empty_since is None:
+                self._empty_since = t
+            elif t - self._empty_since >= self.wc.restock_s:
+                self._lay(t, in_zone=True)
+                self._empty_since = None
+            self.t = t
+            return
         while self._feed_left and self._next_feed <= t:
             self._lay(self._next_feed)
             self._next_feed += self.wc.feed_interval
@@ -99,9 +116,10 @@ class World:
         self.fell_off += len(self.on_belt) - len(keep)
         self.on_belt = keep
 
-    def _lay(self, when: float) -> None:
+    def _lay(self, when: float, in_zone: bool = False) -> None:
         wc = self.wc
-        (p,) = scenes.scene(self.rng, (wc.feed_x, wc.belt_y), (0.01, 0.02 if not wc.disordered else 0.05),
+        x = 0.5 * sum(self.cfg.belt.pick_x) if in_zone else wc.feed_x
+        (p,) = scenes.scene(self.rng, (x, wc.belt_y), (0.01, 0.02 if not wc.disordered else 0.05),
                             wc.disordered, count=1, first_ident=self.fed)
         # Laid at `when`: carried on by the belt since then.
         dx = wc.belt_speed * (self.t - when) if self.t > when else 0.0
