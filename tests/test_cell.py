@@ -41,7 +41,7 @@ def test_the_same_seed_gives_the_same_report(short_run, detector, tmp_path):
 
 
 def test_a_stopped_belt_is_served_by_hand_and_its_cuttings_stuck(detector, tmp_path):
-    # The paper's own set-up: the belt still, a cutting laid in the pick zone each time the last was taken.
+    # The belt still: a cutting laid in the pick zone each time the last was taken.
     cfg = config.load()
     still = replace(cfg, belt=replace(cfg.belt, speed=0.0))
     rep = cell.run(still, detector, cell.SimConfig(cuttings=2, seed=3, time_limit=60.0), tmp_path, progress=False)
