@@ -44,8 +44,8 @@ def test_a_stopped_belt_is_served_by_hand_and_its_cuttings_stuck(detector, tmp_p
     # The belt still: a cutting laid in the pick zone each time the last was taken.
     cfg = config.load()
     still = replace(cfg, belt=replace(cfg.belt, speed=0.0))
-    rep = cell.run(still, detector, cell.SimConfig(cuttings=2, seed=3, time_limit=60.0), tmp_path, progress=False)
-    assert rep["handled"] == 2 and rep["planted"] == 2 and rep["passed_unpicked"] == 0
+    rep = cell.run(still, detector, cell.SimConfig(cuttings=3, seed=0, time_limit=60.0), tmp_path, progress=False)
+    assert rep["handled"] == 3 and rep["planted"] == 3 and rep["passed_unpicked"] == 0
     assert max(rep["grasp_err_mm"].values()) < 3.0
 
 

@@ -69,6 +69,8 @@ class Tracks(Protocol):
 
     def predict(self, ident: int, stamp: float) -> TrackState: ...
 
+    def retire(self, ident: int) -> None: ...
+
 
 @dataclass(frozen=True)
 class CycleConfig:
@@ -466,6 +468,8 @@ class Cycle:
             self._record(now)
             self.phase = "released"
             return
+        # The cutting is off the belt: one laid where it lay (a belt standing still) is another cutting.
+        self.tracker.retire(rec.track)
         c = self.cc
         cell_xyz = self._cells[rec.cell]
         q_i = None

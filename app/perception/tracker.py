@@ -216,6 +216,11 @@ class Tracker:
     def tracks(self) -> list[TrackState]:
         return [self._state(t, t.kf.x, t.kf.P, t.stamp) for t in self._tracks]
 
+    def retire(self, ident: int) -> None:
+        """Track `ident` is gone (the gripper took its cutting): what is seen there next is a new cutting,
+        not this one come back."""
+        self._tracks = [t for t in self._tracks if t.ident != ident]
+
     def predict(self, ident: int, stamp: float) -> TrackState:
         """Where track `ident` will be at `stamp` (its covariance grown accordingly); KeyError if unknown."""
         for t in self._tracks:

@@ -162,6 +162,9 @@ class _Untaken:
     def predict(self, ident: int, stamp: float):
         return self.tracker.predict(ident, stamp)
 
+    def retire(self, ident: int) -> None:
+        self.tracker.retire(ident)
+
 
 def _iou(a: list[float], b: list[float]) -> float:
     w = min(a[2], b[2]) - max(a[0], b[0])

@@ -46,6 +46,8 @@ class WorldConfig:
     # s: with the belt stopped (speed 0), a person lays the next cutting in the pick zone this long after the
     # arm took the last one
     restock_s: float = 1.0
+    # s: ... and takes away one the arm has left lying this long (counted as passed unpicked)
+    abandon_s: float = 20.0
 
 
 @dataclass
@@ -68,6 +70,7 @@ class World:
     _next_feed: float = 0.0
     _feed_left: int = 0
     _empty_since: float | None = None
+    _laid_at: float = 0.0
 
     def feed(self, n: int) -> None:
         """Ask the feeder for n more cuttings, one every feed_interval from now."""
@@ -81,6 +84,7 @@ class World:
         if spacing <= 0:  # a stopped belt: the first cutting is laid in the pick zone
             self._feed_left += 1
             self._lay(self.t, in_zone=True)
+            self._laid_at = self.t
             return
         n = int((until_x - self.wc.feed_x) / spacing)
         for k in range(n, 0, -1):
@@ -95,13 +99,16 @@ class World:
         """Move the belt to time t, feeding as scheduled; cuttings past the belt's end fall off. A stopped
         belt gets its cuttings by hand, one at a time in the pick zone, once the last one has been taken."""
         if self.wc.belt_speed <= 0:
+            if self.on_belt and t - self._laid_at >= self.wc.abandon_s:
+                self.fell_off += len(self.on_belt)
+                self.on_belt = []
             if self.on_belt or not self._feed_left:
                 self._empty_since = None
             elif self._empty_since is None:
                 self._empty_since = t
             elif t - self._empty_since >= self.wc.restock_s:
                 self._lay(t, in_zone=True)
-                self._empty_since = None
+                self._laid_at, self._empty_since = t, None
             self.t = t
             return
         while self._feed_left and self._next_feed <= t:
