@@ -105,8 +105,6 @@ class Choice:
 
     track: TrackState
     traj: JointTrajectory
-    grasp: np.ndarray  # the grasp pose T_base_tool
-    q_grasp: np.ndarray
     plan_s: float
     stem_length: float
     xyz: np.ndarray
@@ -249,9 +247,11 @@ class Cycle:
         for m in methods:
             try:
                 p = planner.plan(self.model, waypoints, m)
-            except planner.OutOfRange as e:
-                # The 3-5-3 overshoots a joint's range here; ruckig keeps positions inside by construction.
+            except ValueError as e:
+                # The 3-5-3 overshoots a joint's range here (ruckig keeps positions inside by construction),
+                # or a path stalls for the path timing: the next method may still get there.
                 log.info("%s: %s", m, e)
+                err = err or e
                 continue
             total += p.compute_s
             try:
@@ -306,7 +306,7 @@ class Cycle:
     def _intercept(self, t: TrackState, q_from: np.ndarray, t_leave: float, now: float) -> Choice:
         """The approach that meets track t where it will be when the gripper arrives (ValueError where that
         lies outside the pick zone or is not certain enough)."""
-        bx, by, bh = self.cfg.belt.pick_x, self.cfg.belt.pick_y, self.cfg.belt.height
+        bx, by = self.cfg.belt.pick_x, self.cfg.belt.pick_y
         c = self.cc
         arrive = t_leave + 1.5
         total_plan = 0.0
@@ -316,13 +316,13 @@ class Cycle:
                 raise ValueError(f"uncertain: {1000 * pred.position_sigma:.1f} mm at +{arrive - now:.2f} s")
             if not (bx[0] <= pred.xy[0] <= bx[1] and by[0] <= pred.xy[1] <= by[1]):
                 raise ValueError("outside the pick zone")
-            xyz = np.array([pred.xy[0], pred.xy[1], bh + (pred.z - bh)])
+            xyz = np.array([pred.xy[0], pred.xy[1], pred.z])
             grasp = layout.grasp_pose(pred.yaw, xyz)
-            traj, q_g, ps = self._approach(q_from, grasp)
+            traj, _, ps = self._approach(q_from, grasp)
             total_plan += ps
             arrive = t_leave + traj.duration
         length = t.stem_length if math.isfinite(t.stem_length) else self.cfg.insertion.grip_to_stem_end
-        return Choice(t, traj, grasp, q_g, total_plan, length, xyz, q_from, t_leave)
+        return Choice(t, traj, total_plan, length, xyz, q_from, t_leave)
 
     def _approach(self, q_from: np.ndarray, grasp: np.ndarray) -> tuple[JointTrajectory, np.ndarray, float]:
         """From the insertion pose, up along the stem, over the target and down to the grasp pose; through
@@ -488,7 +488,7 @@ class Cycle:
                     q_i = self._q(ins, q_a)
                     traj, ps = self._plan(np.array([q, q_l, q_a, q_i]), fallback=clear == CLEARANCES[-1])
                     break
-                except (Collision, ik.Unreachable, ik.OutOfLimits) as e:
+                except ValueError as e:  # a Collision, IK out of reach or limits, or no planner reaching it
                     log.info("transfer to cell %d at %.0f°: %s", rec.cell, math.degrees(alpha), e)
                     q_i = None
             if q_i is not None:

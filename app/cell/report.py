@@ -49,5 +49,5 @@ def table(report: dict, title: str = "simulated cell") -> str:
     handled, planted = report.get("handled", 0), report.get("planted", 0)
     lines.append(f"{'cuttings handled / planted':34} {'':>9} {handled:>4}/{planted:<4}")
     if "passed_unpicked" in report:
-        lines.append(f"{'passed the pick zone unpicked':34} {'':>9} {report['passed_unpicked']:>9}")
+        lines.append(f"{'left the belt unstuck':34} {'':>9} {report['passed_unpicked']:>9}")
     return "\n".join(lines)

@@ -72,6 +72,7 @@ class _Track:
     stem_length: float = math.nan
     stem_samples: list = field(default_factory=list)
     yaw_samples: list = field(default_factory=list)
+    retired: bool = False  # its cutting is in the gripper: no target, and gone at its first miss
 
 
 def _wrap(a: float) -> float:
@@ -136,7 +137,7 @@ class Tracker:
         d /= np.linalg.norm(d)
         n = np.array([-d[1], d[0]])
         floor = self.cfg.belt_sigma_floor**2 * np.eye(2)
-        ts = [t for t in self._tracks if t.confirmed and t.hits >= self.cfg.confirm_hits + 2]
+        ts = [t for t in self._tracks if t.confirmed and not t.retired and t.hits >= self.cfg.confirm_hits + 2]
         if not ts:
             s_along, s_cross = self.cfg.belt_speed_prior_sigma, self.cfg.cross_speed_sigma
             return d * self.cfg.belt_speed_prior, s_along**2 * np.outer(d, d) + s_cross**2 * np.outer(n, n)
@@ -184,7 +185,7 @@ class Tracker:
         for i, t in enumerate(self._tracks):
             if i not in matched_t:
                 t.misses += 1
-        self._tracks = [t for t in self._tracks if t.misses <= self.cfg.max_misses]
+        self._tracks = [t for t in self._tracks if t.misses <= self.cfg.max_misses and not (t.retired and t.misses)]
         for j, o in enumerate(observations):
             if j not in matched_o:
                 self._tracks.append(_Track(self._next, self._new_filter(o), stamp, o.yaw, o.yaw_sigma,
@@ -214,17 +215,20 @@ class Tracker:
                           t.hits, t.misses, t.confirmed, t.z, t.stem_length)
 
     def tracks(self) -> list[TrackState]:
-        return [self._state(t, t.kf.x, t.kf.P, t.stamp) for t in self._tracks]
+        return [self._state(t, t.kf.x, t.kf.P, t.stamp) for t in self._tracks if not t.retired]
 
     def retire(self, ident: int) -> None:
-        """Track `ident` is gone (the gripper took its cutting): what is seen there next is a new cutting,
-        not this one come back."""
-        self._tracks = [t for t in self._tracks if t.ident != ident]
+        """The gripper took track `ident`'s cutting. The track no longer shows, but it keeps what is seen of
+        the cutting as it rises with the jaws (no new track is born on it) until a frame misses it; what is
+        seen where it lay after that is a new cutting, not this one come back."""
+        for t in self._tracks:
+            if t.ident == ident:
+                t.retired = True
 
     def predict(self, ident: int, stamp: float) -> TrackState:
         """Where track `ident` will be at `stamp` (its covariance grown accordingly); KeyError if unknown."""
         for t in self._tracks:
-            if t.ident == ident:
+            if t.ident == ident and not t.retired:
                 dt = stamp - t.stamp
                 kf = KalmanFilter(dim_x=4, dim_z=2)
                 kf.x, kf.P = t.kf.x.copy(), t.kf.P.copy()

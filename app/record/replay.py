@@ -224,6 +224,11 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
                            error_m=float(np.linalg.norm(np.array(xyz) - np.array(t["xyz"]))))
             target_rows.append(row)
 
+    # The cell retired each track whose cutting it gripped; the replay does the same, from the first frame
+    # taken after the grasp.
+    grasps = sorted((c["t_grasp"], c["track"]) for c in ctx.cuttings
+                    if c.get("outcome") != "missed" and isinstance(c.get("t_grasp"), (int, float))
+                    and math.isfinite(c["t_grasp"]))
     src = ReplaySource(path)
     frames = compared = identical = n_rec = n_new = 0
     gained_all = lost_all = 0
@@ -242,6 +247,8 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
             dets = detector.detect(frame.rgb)
             t1 = time.perf_counter()
             obs = loc.observe(dets, frame.depth, frame.stamp)
+            while grasps and grasps[0][0] <= frame.stamp:
+                tracker.retire(grasps.pop(0)[1])
             tracker.update(obs, frame.stamp)
             t2 = time.perf_counter()
             det_ms.append((t1 - t0) * 1e3)

@@ -260,7 +260,8 @@ def report(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, t
         "lower_bound_s": float(np.mean(lb)) if lb else math.nan,
         "planted": len(done),
         "handled": n,
-        # Cuttings the belt carried past the pick zone unpicked (the cell was busy or not sure of them).
+        # Cuttings that left the belt without reaching the tray: off its end, or taken away by hand from a
+        # stopped belt; the ones never gone for and the ones whose grasp missed.
         "passed_unpicked": passed,
         "sim_time_s": t_end,
         "depths_mm": [1000 * r["depth_m"] for r in results],

@@ -79,7 +79,7 @@ class World:
 
     def prefill(self, until_x: float) -> None:
         """Lay cuttings as if the feeder had been running: spaced along the belt from the feeder up to until_x,
-        the most downstream first."""
+        the most downstream first. A stopped belt gets one, in the pick zone, whatever until_x."""
         spacing = self.wc.belt_speed * self.wc.feed_interval
         if spacing <= 0:  # a stopped belt: the first cutting is laid in the pick zone
             self._feed_left += 1
