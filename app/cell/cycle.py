@@ -299,7 +299,7 @@ class Cycle:
                 continue
             try:
                 return self._intercept(t, q_from, t_leave, now)
-            except (ValueError, ik.Unreachable, ik.OutOfLimits) as e:
+            except ValueError as e:  # out of the zone, uncertain, out of reach or limits, no clear way
                 log.debug("track %d refused: %s", t.ident, e)
         return None
 
@@ -318,13 +318,13 @@ class Cycle:
                 raise ValueError("outside the pick zone")
             xyz = np.array([pred.xy[0], pred.xy[1], pred.z])
             grasp = layout.grasp_pose(pred.yaw, xyz)
-            traj, _, ps = self._approach(q_from, grasp)
+            traj, ps = self._approach(q_from, grasp)
             total_plan += ps
             arrive = t_leave + traj.duration
         length = t.stem_length if math.isfinite(t.stem_length) else self.cfg.insertion.grip_to_stem_end
         return Choice(t, traj, total_plan, length, xyz, q_from, t_leave)
 
-    def _approach(self, q_from: np.ndarray, grasp: np.ndarray) -> tuple[JointTrajectory, np.ndarray, float]:
+    def _approach(self, q_from: np.ndarray, grasp: np.ndarray) -> tuple[JointTrajectory, float]:
         """From the insertion pose, up along the stem, over the target and down to the grasp pose; through
         higher via points where the direct ones would touch the belt (the wrist turns over on the way)."""
         c, err = self.cc, None
@@ -338,8 +338,7 @@ class Cycle:
                 q_r = self._q(retract, q_from)
                 q_above = self._q(above, q_r)
                 q_g = self._q(grasp, q_above)
-                traj, ps = self._plan(np.array([q_from, q_r, q_above, q_g]), fallback=clear == CLEARANCES[-1])
-                return traj, q_g, ps
+                return self._plan(np.array([q_from, q_r, q_above, q_g]), fallback=clear == CLEARANCES[-1])
             except Collision as e:
                 err = e
         raise err

@@ -75,10 +75,6 @@ class _Track:
     retired: bool = False  # its cutting is in the gripper: no target, and gone at its first miss
 
 
-def _wrap(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
-
-
 def _robust_yaw(samples: list[float], frame_sigma: float, inlier: float) -> tuple[float, float]:
     """Circular mean of the samples near their circular median, and its 1-σ (rad)."""
     a = np.asarray(samples)

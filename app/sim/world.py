@@ -84,7 +84,6 @@ class World:
         if spacing <= 0:  # a stopped belt: the first cutting is laid in the pick zone
             self._feed_left += 1
             self._lay(self.t, in_zone=True)
-            self._laid_at = self.t
             return
         n = int((until_x - self.wc.feed_x) / spacing)
         for k in range(n, 0, -1):
@@ -108,7 +107,7 @@ class World:
                 self._empty_since = t
             elif t - self._empty_since >= self.wc.restock_s:
                 self._lay(t, in_zone=True)
-                self._laid_at, self._empty_since = t, None
+                self._empty_since = None
             self.t = t
             return
         while self._feed_left and self._next_feed <= t:
@@ -131,6 +130,7 @@ class World:
         # Laid at `when`: carried on by the belt since then.
         dx = wc.belt_speed * (self.t - when) if self.t > when else 0.0
         self.on_belt.append(Placed(p.cutting, p.x + dx, p.y, p.heading, p.lift, p.ident))
+        self._laid_at = when
         self.fed += 1
         self._feed_left -= 1
 
@@ -182,8 +182,7 @@ class World:
         return {"depth_m": depth, "inclination_rad": incl,
                 "depth_ok": ins.depth_range[0] <= depth <= ins.depth_range[1],
                 "vertical_ok": ins.inclination_range[0] <= incl <= ins.inclination_range[1],
-                "damaged": held.damaged, "stem_end_xyz": end.tolist(),
-                "petiole_to_end_m": float(c.petiole_u), "grip_along_m": float(held.along)}
+                "damaged": held.damaged, "stem_end_xyz": end.tolist()}
 
     def dropped(self) -> bool:
         return bool(self.rng.random() < self.wc.drop_probability)
