@@ -31,20 +31,22 @@ def grasp_pose(yaw: float, xyz: np.ndarray) -> np.ndarray:
 
 
 def insertion_pose(cfg: CellConfig, cell_xyz: np.ndarray, inclination: float | None = None,
-                   lift: float = 0.0) -> np.ndarray:
+                   lift: float = 0.0, turn: float = 0.0) -> np.ndarray:
     """T_base_tool where the arm stops to stick a cutting: with the push cylinder extended by its stroke the cut
     end goes `depth` below the surface at the cell centre, the stem at `inclination` to the surface (default
     from the config), the cut end towards the arm; `lift` backs the tool off further along the stem (the
     pre-insertion pose).
 
     The tool approaches horizontally, pointing away from the arm's base, so the wrist trails behind the
-    cutting and the tray stays clear of the forearm.
+    cutting and the tray stays clear of the forearm; `turn` (rad) swings that direction about the vertical
+    through the cell centre. Upright, the cutting then turns about its own stem, which the tray does not
+    mind, and the wrist comes less far round from the belt.
     """
     ins = cfg.insertion
     alpha = ins.inclination if inclination is None else inclination
     radial = np.array([cell_xyz[0], cell_xyz[1], 0.0])
     norm = np.linalg.norm(radial)
-    radial = radial / norm if norm > 1e-9 else np.array([1.0, 0.0, 0.0])
+    radial = transforms.rot_z(turn) @ (radial / norm if norm > 1e-9 else np.array([1.0, 0.0, 0.0]))
     tangential = np.cross([0.0, 0.0, 1.0], radial)
     # Upright: y up (stem hangs along −y), z radial out; then lean by (90° − α) about the tangential axis.
     upright = np.column_stack([tangential, [0.0, 0.0, 1.0], radial])

@@ -159,6 +159,23 @@ def test_insertion_pose_puts_the_cut_end_at_depth_and_angle(cfg):
     assert math.degrees(math.asin(-stem[2])) == pytest.approx(70)
 
 
+def test_a_turned_insertion_still_enters_at_the_cell_centre_at_depth_and_angle(cfg):
+    cell = layout.tray_cells(cfg)[5]
+    ins = cfg.insertion
+    for alpha in (math.radians(90), math.radians(70)):
+        plain = layout.insertion_pose(cfg, cell, alpha)
+        for turn in np.radians([-90, -40, 30, 90]):
+            pose = layout.insertion_pose(cfg, cell, alpha, turn=turn)
+            stem = -pose[:3, 1]
+            end = pose[:3, 3] + stem * (ins.grip_to_stem_end + ins.push_stroke)
+            at_surface = end - stem * (ins.depth / math.sin(alpha))
+            assert at_surface == pytest.approx(cell, abs=1e-9)
+            assert math.degrees(math.asin(-stem[2])) == pytest.approx(math.degrees(alpha))
+            # The jaws' approach direction swings by the turn about the vertical.
+            a, b = plain[:2, 2], pose[:2, 2]
+            assert math.atan2(a[0] * b[1] - a[1] * b[0], a @ b) == pytest.approx(turn)
+
+
 def test_traversal_selection_never_fails_on_the_default_layout(cfg, arm):
     rep = traversal.traverse(arm, [p for _, p in traversal.default_targets(cfg)])
     assert rep.targets == 64

@@ -5,8 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from app.cell.cycle import rest_to_rest_time
+from app import layout
+from app.cell.cycle import Cycle, CycleConfig, rest_to_rest_time
 from app.cli import main
+from app.kinematics import ik
+from app.kinematics.fk import fk
 from app.planning import moves, planner, poly353, pso, topp
 from app.planning.poly353 import Limits
 
@@ -157,3 +160,32 @@ def test_plan_command_bad_input(move, capsys):
     assert main(["plan", "--from", "0,0,0", "--via", q, "--via", q, "--to", q]) == 2
     assert main(["plan", "--from", q, "--via", q, "--via", q, "--to", "9,0,0,0,0,0"]) == 2
     assert "outside" in capsys.readouterr().err
+
+
+def test_the_transfer_turns_the_upright_cutting_about_its_stem_where_that_is_faster(cfg, arm):
+    """Upright, how the cutting is turned about its stem does not matter to the tray, but it does to the wrist:
+    the cycle plans the transfer for the turn that gets there first, clear of the cell."""
+    cyc = Cycle(cfg, arm, None, None, None)
+    cc, cells, stem = CycleConfig(), layout.tray_cells(cfg), cfg.insertion.grip_to_stem_end
+    pick = layout.pick_zone_points(cfg, 1, 1)[0]
+    turned = plain = 0.0
+    for yaw in (0.0, np.pi / 2):
+        grasp = layout.grasp_pose(yaw, pick)
+        q = ik.ik(arm, grasp)
+        lift = grasp.copy()
+        lift[2, 3] += cc.lift
+        for cell in (3, 6, 12):
+            traj, _, alpha, turn = cyc.transfer(q, cell, stem)
+            cyc.geometry.check(traj)
+            end = fk(arm, traj.sample(traj.duration)[0])
+            assert end == pytest.approx(layout.insertion_pose(cfg, cells[cell], alpha, turn=turn), abs=1e-6)
+            # The same motion unturned: grasp, lift, above the cell, inserted.
+            w = [q]
+            for pose in (lift, layout.insertion_pose(cfg, cells[cell], alpha, cc.approach),
+                         layout.insertion_pose(cfg, cells[cell], alpha)):
+                w.append(ik.ik(arm, pose, current=w[-1]))
+            unturned = planner.plan(arm, np.array(w), "topp").trajectory
+            cyc.geometry.check(unturned)
+            assert traj.duration <= unturned.duration + 1e-3
+            turned, plain = turned + traj.duration, plain + unturned.duration
+    assert turned < 0.9 * plain

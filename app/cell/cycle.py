@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import asdict, dataclass, field, replace
 from typing import Protocol
 
@@ -28,7 +29,7 @@ from app.kinematics import ik
 from app.kinematics.fk import fk
 from app.kinematics.model import ArmModel
 from app.perception.tracker import TrackState
-from app.planning import planner
+from app.planning import planner, topp
 from app.planning.collision import CellGeometry, Collision
 from app.planning.trajectory import JointTrajectory
 from app.record.sink import NullSink, Sink
@@ -40,6 +41,11 @@ PLANNERS = ("topp", "ruckig", "pso")  # what motion.planner may name; the others
 # Via points at these multiples of the configured heights, in turn, where the lower ones' path would touch
 # the cell: a higher detour with the time-optimal planner is shorter than the other planner's path.
 CLEARANCES = (1.0, 2.0, 3.0)
+# Turns of the insertion about the vertical (layout.insertion_pose): upright, the cutting does not mind how
+# it is turned about its stem, and the right turn spares the wrist half a turn: the transfer and the
+# approach after it are 0.3–0.6 s shorter together.
+TURNS = np.radians(np.arange(-90.0, 91.0, 10.0))
+RANKED = 3  # clear candidates kept; the first is nearly always planned clear from where the jaws closed
 
 
 class Arm(Protocol):
@@ -127,6 +133,7 @@ class CuttingRecord:
     outcome: str = ""
     plan_s: list[float] = field(default_factory=list)
     inclination: float = math.nan  # rad, as planned for the cell
+    turn: float = math.nan  # rad, of the insertion about the vertical (layout.insertion_pose)
     lower_bound_s: float = math.nan
 
 
@@ -164,6 +171,8 @@ class Cycle:
         self._next_fresh = False
         self.model_period = 0.004  # the stepping period: a precomputed plan must start within half of it
         self._cur_lb_from: np.ndarray | None = None
+        self._ranked: list[tuple[float, float]] = []
+        self._rank_s = 0.0
         self.waiting = ""
 
     @property
@@ -449,6 +458,11 @@ class Cycle:
         self._cur_cell = cell
         self._cur_lb_from = q_from
         self._go(nxt.traj, now)
+        # While the arm goes for it: the turns into its cell, ranked from where the jaws will close.
+        t0 = time.perf_counter()
+        self._ranked = self._rank(nxt.traj.sample(nxt.traj.duration)[0], cell, nxt.stem_length,
+                                  self._alpha[cell])
+        self._rank_s = time.perf_counter() - t0
         self.phase = "approach"
         self.sink.target(now, {"track": t.ident, "cell": cell, "xyz": nxt.xyz.tolist(), "yaw": float(t.yaw),
                                "arrive_s": now + nxt.traj.duration, "stem_length": nxt.stem_length,
@@ -470,35 +484,15 @@ class Cycle:
         # The cutting is off the belt: one laid where it lay (a belt standing still) is another cutting.
         self.tracker.retire(rec.track)
         c = self.cc
-        cell_xyz = self._cells[rec.cell]
-        q_i = None
-        # The cell's inclination first; a short stem puts the wrist lower, so less steep where that touches.
-        for alpha in self._alphas_from(self._alpha[rec.cell]):
-            ins = _insertion_pose(self.cfg, cell_xyz, rec.stem_length, alpha, 0.0)
-            if not self._clear([ins], q):
-                continue  # the insertion pose itself touches: no via point helps, lean more
-            for clear in CLEARANCES:  # higher via points when the direct ones would touch the cell
-                lift_pose = fk(self.model, q)
-                lift_pose[:3, 3] += np.array([0.0, 0.0, c.lift * clear])
-                above = _insertion_pose(self.cfg, cell_xyz, rec.stem_length, alpha, c.approach * clear)
-                try:
-                    q_l = self._q(lift_pose, q)
-                    q_a = self._q(above, q_l)
-                    q_i = self._q(ins, q_a)
-                    traj, ps = self._plan(np.array([q, q_l, q_a, q_i]), fallback=clear == CLEARANCES[-1])
-                    break
-                except ValueError as e:  # a Collision, IK out of reach or limits, or no planner reaching it
-                    log.info("transfer to cell %d at %.0f°: %s", rec.cell, math.degrees(alpha), e)
-                    q_i = None
-            if q_i is not None:
-                break
-        if q_i is None:
+        found = self.transfer(q, rec.cell, rec.stem_length)
+        if found is None:
             self._state = FAULT
             self.sink.state(now, FAULT, f"no collision-free transfer to tray cell {rec.cell}")
             log.error("fault: no collision-free transfer to tray cell %d", rec.cell)
             return
-        rec.plan_s.append(ps)
-        rec.inclination = alpha
+        traj, ps, rec.inclination, rec.turn = found
+        rec.plan_s.append(self._rank_s + ps)
+        q_i = traj.sample(traj.duration)[0]
         rec.lower_bound_s = (rest_to_rest_time(self._cur_lb_from, q, self.model.max_velocity,
                                                self.model.max_acceleration)
                              + rest_to_rest_time(q, q_i, self.model.max_velocity, self.model.max_acceleration)
@@ -510,6 +504,60 @@ class Cycle:
         # of slack make sure the plan waits for the arm, never the arm for a plan already stale.
         self._next = self.choose(now, q_i, now + traj.duration + c.push_s + c.open_s + 4 * self.model_period)
         self._next_fresh = False
+
+    def _transfer_waypoints(self, q: np.ndarray, cell: int, stem_length: float, alpha: float, turn: float,
+                            clear: float) -> np.ndarray:
+        """Grasp → lift → above the cell → inserted, the via points `clear` times the configured heights."""
+        c, cell_xyz = self.cc, self._cells[cell]
+        lift_pose = fk(self.model, q)
+        lift_pose[:3, 3] += np.array([0.0, 0.0, c.lift * clear])
+        above = _insertion_pose(self.cfg, cell_xyz, stem_length, alpha, c.approach * clear, turn)
+        ins = _insertion_pose(self.cfg, cell_xyz, stem_length, alpha, 0.0, turn)
+        q_l = self._q(lift_pose, q)
+        q_a = self._q(above, q_l)
+        return np.array([q, q_l, q_a, self._q(ins, q_a)])
+
+    def _rank(self, q: np.ndarray, cell: int, stem_length: float, alpha: float) -> list[tuple[float, float]]:
+        """The first few (turn, clearance) pairs for the transfer from q into the cell at inclination alpha,
+        fastest first, whose path (timed roughly) stays clear of the cell."""
+        timed = []
+        for clear in CLEARANCES:
+            for turn in TURNS:
+                try:
+                    rough = topp.rough(self.model, self._transfer_waypoints(q, cell, stem_length, alpha,
+                                                                            float(turn), clear))
+                except ValueError:  # out of reach or limits, or a path that stalls
+                    continue
+                timed.append((rough.duration, float(turn), clear, rough))
+        out = []
+        for _, turn, clear, rough in sorted(timed, key=lambda r: r[0]):
+            try:
+                self.geometry.check(rough)
+            except Collision:
+                continue
+            out.append((turn, clear))
+            if len(out) == RANKED:
+                break
+        return out
+
+    def transfer(self, q: np.ndarray, cell: int, stem_length: float
+                  ) -> tuple[JointTrajectory, float, float, float] | None:
+        """The fastest clear transfer found from q into tray cell `cell`: (trajectory, compute s, inclination,
+        turn), or None. The cell's inclination first, less steep where that touches; at each, the turns as
+        ranked (for the first, while the arm went for the cutting, from where the jaws were to close); where
+        none of them is clear, the unturned one through ever higher via points with every planner."""
+        for alpha in self._alphas_from(self._alpha[cell]):
+            first = alpha == self._alpha[cell] and self._ranked
+            tries = [(t, c, False) for t, c in (self._ranked if first else self._rank(q, cell, stem_length, alpha))]
+            for turn, clear, fallback in tries + [(0.0, c, c == CLEARANCES[-1]) for c in CLEARANCES]:
+                try:
+                    w = self._transfer_waypoints(q, cell, stem_length, alpha, turn, clear)
+                    traj, ps = self._plan(w, fallback=fallback)
+                    return traj, ps, alpha, turn
+                except ValueError as e:  # a Collision, IK out of reach or limits, or no planner reaching it
+                    log.info("transfer to cell %d at %.0f°, turned %.0f°: %s", cell, math.degrees(alpha),
+                             math.degrees(turn), e)
+        return None
 
     def _finish(self, now: float) -> None:
         rec = self._cur
@@ -530,8 +578,8 @@ class Cycle:
 
 
 def _insertion_pose(cfg: CellConfig, cell_xyz: np.ndarray, stem_length: float, alpha: float,
-                    lift: float) -> np.ndarray:
+                    lift: float, turn: float = 0.0) -> np.ndarray:
     """The config's insertion pose at inclination alpha with this cutting's own petiole → cut-end length."""
     c = replace(cfg, insertion=replace(cfg.insertion, grip_to_stem_end=stem_length))
-    return layout.insertion_pose(c, cell_xyz, alpha, lift=lift)
+    return layout.insertion_pose(c, cell_xyz, alpha, lift=lift, turn=turn)
 
