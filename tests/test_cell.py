@@ -5,10 +5,12 @@ import json
 import math
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from app import config
 from app.cli import DEFAULT_WEIGHTS
+from app.kinematics.fk import fk
 from app.perception.detector import Detector
 from app.sim import cell
 
@@ -94,3 +96,27 @@ def test_pause_holds_between_cuttings_and_a_full_tray_waits_for_tray_replaced(de
         assert cy.records[-1].cell == 0  # the new tray's first cell
     finally:
         c.close()
+
+
+def test_a_grasp_that_closes_on_nothing_is_counted_the_jaws_rise_clear_and_the_cell_goes_on(detector, tmp_path):
+    # A finger pushes every cutting aside as the jaws close: each grasp closes on nothing.
+    c = cell.SimCell(config.load(), detector, cell.SimConfig(cuttings=2, seed=0, nudge_probability=1.0), tmp_path)
+    played = []
+    play = c.arm.play
+    c.arm.play = lambda traj: (played.append((len(c.cycle.records), traj)), play(traj))[1]
+    try:
+        c.cycle.start(0.0)
+        assert _until(c, c.done, 60.0)
+        rep = c.report()
+    finally:
+        c.close()
+    assert rep["handled"] == 2 and rep["planted"] == 0 and rep["missed_pct"] == 100.0
+    assert [r.outcome for r in c.cycle.records] == ["missed", "missed"]
+    book = (tmp_path / "traybook.json").read_text()
+    assert '"planted"' not in book and '"reserved"' not in book  # the cells were given back
+    # From the empty grasp the open jaws first rise straight up, not along the belt past the cutting.
+    traj = next(t for n, t in played if n == 1)
+    ts = np.linspace(0.0, traj.duration, 400)
+    tcp = np.array([fk(c.model, q)[:3, 3] for q in traj.sample_many(ts)[0]])
+    rising = tcp[: int(np.argmax(tcp[:, 2] >= tcp[0, 2] + 0.03))]
+    assert len(rising) > 1 and np.linalg.norm(rising[:, :2] - tcp[0, :2], axis=1).max() < 0.005

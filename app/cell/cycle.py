@@ -334,13 +334,16 @@ class Cycle:
         return Choice(t, traj, total_plan, length, xyz, q_from, t_leave)
 
     def _approach(self, q_from: np.ndarray, grasp: np.ndarray) -> tuple[JointTrajectory, float]:
-        """From the insertion pose, up along the stem, over the target and down to the grasp pose; through
-        higher via points where the direct ones would touch the belt (the wrist turns over on the way)."""
+        """From the insertion pose up along the stem (from an empty grasp straight up), over the target and down
+        to the grasp pose; through higher via points where the direct ones would touch the belt (the wrist
+        turns over on the way)."""
         c, err = self.cc, None
         pose_from = fk(self.model, q_from)
+        # Up along the stem of the cutting just stuck; straight up from the belt where the jaws closed on nothing.
+        up = pose_from[:3, 1] if pose_from[2, 1] > 0.5 else np.array([0.0, 0.0, 1.0])
         for clear in CLEARANCES:
             retract = pose_from.copy()
-            retract[:3, 3] = pose_from[:3, 3] + pose_from[:3, 1] * c.retract * clear  # up along the stem
+            retract[:3, 3] = pose_from[:3, 3] + up * c.retract * clear
             above = grasp.copy()
             above[2, 3] += c.lift * clear
             try:

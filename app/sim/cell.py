@@ -44,6 +44,7 @@ class SimConfig:
     perception_latency: float = 0.06  # s: TensorRT fp16 YOLOv5s on the Orin Nano, capture to tracks
     time_limit: float = 600.0  # simulated seconds
     drop_probability: float = 0.002  # a cutting slipping from closed jaws on the way to the tray
+    nudge_probability: float = 0.0  # a cutting pushed aside by the closing jaws (a miss; it lies on)
 
 
 class CanArm:
@@ -138,7 +139,7 @@ class SimCell:
         self.camera_info = calibration.load_camera()
         self.T_base_camera = calibration.load_handeye().T_base_camera
         wc = WorldConfig(belt_speed=cfg.belt.speed, disordered=sc.disordered,
-                         drop_probability=sc.drop_probability)
+                         drop_probability=sc.drop_probability, nudge_probability=sc.nudge_probability)
         self.world = World(cfg, wc, np.random.default_rng(sc.seed + 1))
         # The belt already carries cuttings up to just before the pick zone, as on a line that runs.
         self.world.prefill(cfg.belt.pick_x[0] - 0.02)

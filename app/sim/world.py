@@ -6,7 +6,9 @@ Gripper (MHZ2-16): the jaws close on the stem if the petiole lies within the jaw
 (opening 12.5 mm − stem 6.4 mm: about 3 mm a side) and within half the jaw length along it, with the jaws
 turned less than the tolerance to the stem; otherwise the cutting is missed. The grip force (30–36 N) crushes
 the stem where it exceeds the stem's shear limit load (Table 1: 60.4 N mean; a spread makes weak stems), and
-jaws that close on the roots (grasp too near the cut end) damage them.
+jaws that close on the roots (grasp too near the cut end) damage them. Now and then a finger catches a leaf
+as the jaws close and pushes the cutting aside instead (`nudge_probability`): the jaws close on nothing and
+the cutting lies a few millimetres from where it was.
 
 Insertion: the cut end goes where the tool puts it, plus the medium's give (coir : perlite, 1 mm) and the
 push's spread; depth is measured below the tray surface, inclination between the stem and the surface.
@@ -16,7 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -42,6 +44,8 @@ class WorldConfig:
     medium_sigma: float = 0.001  # m
     incline_sigma: float = math.radians(1.5)
     drop_probability: float = 0.002  # a cutting slipping from closed jaws during the transfer
+    nudge_probability: float = 0.0  # a cutting pushed aside by the closing jaws, which then hold nothing
+    nudge: tuple[float, float] = (0.004, 0.010)  # m across the stem, the push's range
     end_x: float = 0.45  # cuttings past this fall off the belt's end
     # s: with the belt stopped (speed 0), a person lays the next cutting in the pick zone this long after the
     # arm took the last one
@@ -161,6 +165,11 @@ class World:
                          nearest[1], 1e3 * nearest[2], 1e3 * nearest[3], math.degrees(nearest[4]))
             return None
         p, along, across = best
+        if self.wc.nudge_probability > 0 and self.rng.random() < self.wc.nudge_probability:
+            h, d = p.heading, float(self.rng.uniform(*self.wc.nudge)) * (1 if across < 0 else -1)
+            self.on_belt[self.on_belt.index(p)] = replace(p, x=p.x - d * math.sin(h), y=p.y + d * math.cos(h))
+            log.info("a finger pushed cutting %d %.1f mm aside: the jaws closed on nothing", p.ident, 1e3 * abs(d))
+            return None
         force = self.rng.uniform(*self.wc.grip_force)
         limit = self.rng.normal(*self.wc.shear_limit)
         roots = p.cutting.petiole_u + along < 0.012  # jaws on the lowest 12 mm: roots and cut end
