@@ -38,9 +38,9 @@ def insertion_pose(cfg: CellConfig, cell_xyz: np.ndarray, inclination: float | N
     pre-insertion pose).
 
     The tool approaches horizontally, pointing away from the arm's base, so the wrist trails behind the
-    cutting and the tray stays clear of the forearm; `turn` (rad) swings that direction about the vertical
-    through the cell centre. Upright, the cutting then turns about its own stem, which the tray does not
-    mind, and the wrist comes less far round from the belt.
+    cutting and the tray stays clear of the forearm; `turn` (rad) swings that direction, and with it the
+    lean, about the vertical through the cell centre. Upright, the cutting then turns about its own stem,
+    which the tray does not mind, and the wrist comes less far round from the belt.
     """
     ins = cfg.insertion
     alpha = ins.inclination if inclination is None else inclination

@@ -162,7 +162,7 @@ def test_plan_command_bad_input(move, capsys):
     assert "outside" in capsys.readouterr().err
 
 
-def test_the_transfer_turns_the_upright_cutting_about_its_stem_where_that_is_faster(cfg, arm):
+def test_the_transfer_turns_the_cutting_about_the_vertical_where_that_is_faster(cfg, arm):
     """Upright, how the cutting is turned about its stem does not matter to the tray, but it does to the wrist:
     the cycle plans the transfer for the turn that gets there first, clear of the cell."""
     cyc = Cycle(cfg, arm, None, None, None)
@@ -174,7 +174,7 @@ def test_the_transfer_turns_the_upright_cutting_about_its_stem_where_that_is_fas
         q = ik.ik(arm, grasp)
         lift = grasp.copy()
         lift[2, 3] += cc.lift
-        for cell in (3, 6, 12):
+        for cell in (3, 6, 12, 27):  # the last leans: over the far row the forearm would touch at 90°
             traj, _, alpha, turn = cyc.transfer(q, cell, stem)
             cyc.geometry.check(traj)
             end = fk(arm, traj.sample(traj.duration)[0])

@@ -4,12 +4,13 @@ States: idle → homing → running ⇄ paused, stopping → idle, and fault (fr
 Commands: start, pause, resume, stop, reset, tray_replaced. The cell is stepped (`step(now)`) by whoever
 owns time: a thread in the real cell, the simulator's scheduler in the twin, so both run the same code.
 
-Running, per cutting: approach (a 3-5-3 from where the last insertion ended, through a retract point and a
-point above the target, down to the grasp pose where the cutting will be when the gripper arrives), close
-the gripper, transfer (through a lift point and a point above the tray cell, down to the insertion pose at
-the stem length this cutting was seen to have), push, release — and straight on to the next cutting. There
-is no return to zero: the next target and its approach are computed while the current cutting is carried
-to the tray, so the arm never waits for planning.
+Running, per cutting: approach (from where the last insertion ended, through a retract point and a point
+above the target, down to the grasp pose where the cutting will be when the gripper arrives), close the
+gripper, transfer (through a lift point and a point above the tray cell, down to the insertion pose at the
+stem length this cutting was seen to have, turned about the vertical as gets it there soonest), push,
+release — and straight on to the next cutting. There is no return to zero: the next target and its approach
+are computed while the current cutting is carried to the tray, and the transfer's candidate turns while the
+arm goes for the cutting; at the grasp only the transfer itself is planned.
 """
 
 from __future__ import annotations
@@ -42,9 +43,9 @@ PLANNERS = ("topp", "ruckig", "pso")  # what motion.planner may name; the others
 # the cell: a higher detour with the time-optimal planner is shorter than the other planner's path.
 CLEARANCES = (1.0, 2.0, 3.0)
 # Turns of the insertion about the vertical (layout.insertion_pose): upright, the cutting does not mind how
-# it is turned about its stem, and the right turn spares the wrist half a turn: the transfer and the
-# approach after it are 0.3–0.6 s shorter together.
-TURNS = np.radians(np.arange(-90.0, 91.0, 10.0))
+# it is turned about its stem (leaning, its lean turns too), and the right turn spares the wrist: on average
+# the transfer is about 0.11 s shorter and the approach after it 0.06 s. Beyond ±90° the wrist would lead.
+TURNS = np.radians(np.arange(-90.0, 91.0, 15.0))
 RANKED = 3  # clear candidates kept; the first is nearly always planned clear from where the jaws closed
 
 
@@ -134,6 +135,7 @@ class CuttingRecord:
     plan_s: list[float] = field(default_factory=list)
     inclination: float = math.nan  # rad, as planned for the cell
     turn: float = math.nan  # rad, of the insertion about the vertical (layout.insertion_pose)
+    rank_s: float = math.nan  # s computing the transfer's candidates, while the arm went for the cutting
     lower_bound_s: float = math.nan
 
 
@@ -171,8 +173,8 @@ class Cycle:
         self._next_fresh = False
         self.model_period = 0.004  # the stepping period: a precomputed plan must start within half of it
         self._cur_lb_from: np.ndarray | None = None
-        self._ranked: list[tuple[float, float]] = []
-        self._rank_s = 0.0
+        # The transfer's candidates, ranked while the arm goes for the cutting: for (cell, alpha, stem length).
+        self._ranked: tuple[tuple[int, float, float], list[tuple[float, float]]] | None = None
         self.waiting = ""
 
     @property
@@ -235,7 +237,9 @@ class Cycle:
     def _inclinations(self) -> list[float]:
         """Per tray cell, the steepest inclination (the configured one first, then 5° less at a time, not
         below 5° inside the accepted range) whose insertion and pre-insertion poses are reachable and clear
-        of the tray: over the far cells the forearm would reach down into the tray at 90°."""
+        of the tray unturned: over the far cells the forearm would reach down into the tray at 90°. Some
+        turns would let it in upright there, but only by a wrist's detour that costs more time than the
+        lean."""
         out = []
         for i, cell in enumerate(self._cells):
             for alpha in self._alphas_from(self.cfg.insertion.inclination):
@@ -463,9 +467,10 @@ class Cycle:
         self._go(nxt.traj, now)
         # While the arm goes for it: the turns into its cell, ranked from where the jaws will close.
         t0 = time.perf_counter()
-        self._ranked = self._rank(nxt.traj.sample(nxt.traj.duration)[0], cell, nxt.stem_length,
-                                  self._alpha[cell])
-        self._rank_s = time.perf_counter() - t0
+        alpha = self._alpha[cell]
+        self._ranked = ((cell, alpha, nxt.stem_length),
+                        self._rank(nxt.traj.sample(nxt.traj.duration)[0], cell, nxt.stem_length, alpha))
+        self._cur.rank_s = time.perf_counter() - t0
         self.phase = "approach"
         self.sink.target(now, {"track": t.ident, "cell": cell, "xyz": nxt.xyz.tolist(), "yaw": float(t.yaw),
                                "arrive_s": now + nxt.traj.duration, "stem_length": nxt.stem_length,
@@ -488,13 +493,14 @@ class Cycle:
         self.tracker.retire(rec.track)
         c = self.cc
         found = self.transfer(q, rec.cell, rec.stem_length)
+        self._ranked = None
         if found is None:
             self._state = FAULT
             self.sink.state(now, FAULT, f"no collision-free transfer to tray cell {rec.cell}")
             log.error("fault: no collision-free transfer to tray cell %d", rec.cell)
             return
         traj, ps, rec.inclination, rec.turn = found
-        rec.plan_s.append(self._rank_s + ps)
+        rec.plan_s.append(ps)
         q_i = traj.sample(traj.duration)[0]
         rec.lower_bound_s = (rest_to_rest_time(self._cur_lb_from, q, self.model.max_velocity,
                                                self.model.max_acceleration)
@@ -523,9 +529,11 @@ class Cycle:
     def _rank(self, q: np.ndarray, cell: int, stem_length: float, alpha: float) -> list[tuple[float, float]]:
         """The first few (turn, clearance) pairs for the transfer from q into the cell at inclination alpha,
         fastest first, whose path (timed roughly) stays clear of the cell."""
-        timed = []
-        for clear in CLEARANCES:
-            for turn in TURNS:
+        cell_xyz, timed = self._cells[cell], []
+        for turn in TURNS:
+            if not self._clear([_insertion_pose(self.cfg, cell_xyz, stem_length, alpha, 0.0, float(turn))], q):
+                continue  # the insertion pose itself touches or is out of reach: no via point helps
+            for clear in CLEARANCES:
                 try:
                     rough = topp.rough(self.model, self._transfer_waypoints(q, cell, stem_length, alpha,
                                                                             float(turn), clear))
@@ -544,15 +552,20 @@ class Cycle:
         return out
 
     def transfer(self, q: np.ndarray, cell: int, stem_length: float
-                  ) -> tuple[JointTrajectory, float, float, float] | None:
+                 ) -> tuple[JointTrajectory, float, float, float] | None:
         """The fastest clear transfer found from q into tray cell `cell`: (trajectory, compute s, inclination,
         turn), or None. The cell's inclination first, less steep where that touches; at each, the turns as
         ranked (for the first, while the arm went for the cutting, from where the jaws were to close); where
         none of them is clear, the unturned one through ever higher via points with every planner."""
         for alpha in self._alphas_from(self._alpha[cell]):
-            first = alpha == self._alpha[cell] and self._ranked
-            tries = [(t, c, False) for t, c in (self._ranked if first else self._rank(q, cell, stem_length, alpha))]
-            for turn, clear, fallback in tries + [(0.0, c, c == CLEARANCES[-1]) for c in CLEARANCES]:
+            key = (cell, alpha, stem_length)
+            ranked = self._ranked[1] if self._ranked and self._ranked[0] == key else \
+                self._rank(q, cell, stem_length, alpha)
+            tries = [(t, c, False) for t, c in ranked]
+            if self._clear([_insertion_pose(self.cfg, self._cells[cell], stem_length, alpha, 0.0)], q):
+                last = CLEARANCES[-1]
+                tries += [(0.0, c, c == last) for c in CLEARANCES if (0.0, c) not in ranked or c == last]
+            for turn, clear, fallback in tries:
                 try:
                     w = self._transfer_waypoints(q, cell, stem_length, alpha, turn, clear)
                     traj, ps = self._plan(w, fallback=fallback)

@@ -182,7 +182,7 @@ def retime(model: ArmModel, path: Path, limits: Limits, step: float = STEP) -> J
 def rough(model: ArmModel, waypoints: np.ndarray, limits: Limits | None = None, step: float = 0.05
           ) -> JointTrajectory:
     """The motion `plan` gives through the waypoints, on a coarser grid: its path is the same, its duration
-    within a percent, at a tenth of the cost; for ranking candidate paths, not for streaming.
+    within about 0.1 % of it, at a ninth of the cost; for ranking candidate paths, not for streaming.
     ValueError where the path stalls."""
     limits = Limits.of(model) if limits is None else limits
     inner = Limits(limits.velocity, limits.acceleration * MARGIN, limits.tcp_speed)
