@@ -99,7 +99,7 @@ def test_pause_holds_between_cuttings_and_a_full_tray_waits_for_tray_replaced(de
 
 
 def test_a_grasp_that_closes_on_nothing_is_counted_the_jaws_rise_clear_and_the_cell_goes_on(detector, tmp_path):
-    # A finger pushes every cutting aside as the jaws close: each grasp closes on nothing.
+    # A finger pushes every cutting aside as the jaws close: each grasp, and each second try, closes on nothing.
     c = cell.SimCell(config.load(), detector, cell.SimConfig(cuttings=2, seed=0, nudge_probability=1.0), tmp_path)
     played = []
     play = c.arm.play
@@ -111,7 +111,10 @@ def test_a_grasp_that_closes_on_nothing_is_counted_the_jaws_rise_clear_and_the_c
     finally:
         c.close()
     assert rep["handled"] == 2 and rep["planted"] == 0 and rep["missed_pct"] == 100.0
-    assert [r.outcome for r in c.cycle.records] == ["missed", "missed"]
+    # The first was gone for twice, then the cell went on to the next (the run ends at its first miss).
+    recs = c.cycle.records
+    assert [r.outcome for r in recs] == ["missed"] * 3 and recs[0].track == recs[1].track != recs[2].track
+    assert rep["retried"] == 1
     book = (tmp_path / "traybook.json").read_text()
     assert '"planted"' not in book and '"reserved"' not in book  # the cells were given back
     # From the empty grasp the open jaws first rise straight up, not along the belt past the cutting.
@@ -120,3 +123,19 @@ def test_a_grasp_that_closes_on_nothing_is_counted_the_jaws_rise_clear_and_the_c
     tcp = np.array([fk(c.model, q)[:3, 3] for q in traj.sample_many(ts)[0]])
     rising = tcp[: int(np.argmax(tcp[:, 2] >= tcp[0, 2] + 0.03))]
     assert len(rising) > 1 and np.linalg.norm(rising[:, :2] - tcp[0, :2], axis=1).max() < 0.005
+
+
+def test_a_cutting_pushed_aside_by_the_jaws_is_found_again_and_stuck(detector, tmp_path):
+    c = cell.SimCell(config.load(), detector, cell.SimConfig(cuttings=2, seed=0, nudge_probability=1.0), tmp_path)
+    try:
+        c.cycle.start(0.0)
+        assert _until(c, lambda: len(c.cycle.records) == 1, 30.0)  # the first grasp pushed it aside
+        c.world.wc = replace(c.world.wc, nudge_probability=0.0)
+        assert _until(c, c.done, 60.0)
+        rep = c.report()
+    finally:
+        c.close()
+    recs = c.cycle.records
+    assert [r.outcome for r in recs] == ["missed", "planted", "planted"] and recs[0].track == recs[1].track
+    assert rep["handled"] == 2 and rep["planted"] == 2 and rep["missed_pct"] == 0.0 and rep["retried"] == 1
+    assert rep["depth_ok_pct"] == 100.0

@@ -4,6 +4,7 @@ import hashlib
 import io
 import json
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -160,6 +161,30 @@ def test_replay_reproduces_the_recorded_detections_and_targets(sim_recording):
     again = replay.replay(path, det, sha256(cli.DEFAULT_WEIGHTS))
     rep.pop("timing"), again.pop("timing")
     assert json.dumps(again) == json.dumps(rep)  # deterministic
+
+
+def test_a_replay_goes_for_a_missed_cutting_again_as_the_cell_did(cfg, tmp_path):
+    # The jaws push the cutting aside at the first grasp, and the cell goes for it again and sticks it.
+    path = tmp_path / "retry.mcap"
+    det = PixelKeyedDetector()
+    rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
+    cell = sim_cell.SimCell(cfg, det, sim_cell.SimConfig(cuttings=2, seed=4, nudge_probability=1.0), tmp_path / "w",
+                            sink=rec)
+    det.watch(cell.camera)
+    cell.cycle.start(0.0)
+    try:
+        while not cell.cycle.records and cell.t < 30.0:
+            cell.step()
+        cell.world.wc = replace(cell.world.wc, nudge_probability=0.0)
+        while len(cell.cycle.records) < 2 and cell.t < 60.0:
+            cell.step()
+    finally:
+        cell.close()
+        rec.close()
+    recs = cell.cycle.records
+    assert [r.outcome for r in recs] == ["missed", "planted"] and recs[0].track == recs[1].track
+    t = replay.replay(path, det, sha256(cli.DEFAULT_WEIGHTS))["targets"]
+    assert t["recorded"] == t["compared"] >= 2 and t["same_track"] == t["compared"] and t["max_error_m"] <= 1e-6
 
 
 def test_replay_with_other_detections_says_what_changed(sim_recording):

@@ -78,6 +78,8 @@ class Tracks(Protocol):
 
     def retire(self, ident: int) -> None: ...
 
+    def disturb(self, ident: int) -> None: ...
+
 
 @dataclass(frozen=True)
 class CycleConfig:
@@ -93,6 +95,7 @@ class CycleConfig:
     yaw_replan: float = math.radians(5)  # a precomputed plan whose target's yaw has since moved this far is redone
     plan_compute_s: float = 0.05  # s a choice and its plan take on the target device, when made at the start
     intercept_iterations: int = 3
+    retries: int = 1  # a cutting the jaws closed beside is gone for again this often, while it is a target
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> CycleConfig:
@@ -136,6 +139,7 @@ class CuttingRecord:
     inclination: float = math.nan  # rad, as planned for the cell
     turn: float = math.nan  # rad, of the insertion about the vertical (layout.insertion_pose)
     rank_s: float = math.nan  # s computing the transfer's candidates, while the arm went for the cutting
+    tracks_stamp: float = math.nan  # stamp of the newest frame in the tracks when the jaws closed
     lower_bound_s: float = math.nan
 
 
@@ -168,6 +172,7 @@ class Cycle:
         self._cur: CuttingRecord | None = None
         self._cur_cell: int | None = None
         self._taken: set[int] = set()
+        self._attempts: dict[int, int] = {}
         self._retry_at = 0.0
         self._fresh_lead = self.cc.plan_compute_s
         self._next_fresh = False
@@ -480,6 +485,8 @@ class Cycle:
     def _grasped(self, now: float) -> None:
         rec = self._cur
         rec.t_grasp = now
+        # The newest frame in the tracks when the jaws closed: a replay retires or disturbs the track there too.
+        rec.tracks_stamp = max((t.stamp for t in self.tracker.tracks()), default=math.nan)
         q = self.arm.joints()
         rec.grasp_tool_xyz = fk(self.model, q)[:3, 3].tolist()
         if self.arm.gripper_closed_empty():
@@ -488,6 +495,11 @@ class Cycle:
             self.book.release(rec.cell)
             self._record(now)
             self.phase = "released"
+            # Still on the belt, perhaps pushed aside: gone for again once frames have found it, `retries` times.
+            self._attempts[rec.track] = self._attempts.get(rec.track, 0) + 1
+            if self._attempts[rec.track] <= self.cc.retries:
+                self.tracker.disturb(rec.track)
+                self._taken.discard(rec.track)
             return
         # The cutting is off the belt: one laid where it lay (a belt standing still) is another cutting.
         self.tracker.retire(rec.track)

@@ -221,6 +221,15 @@ class Tracker:
             if t.ident == ident:
                 t.retired = True
 
+    def disturb(self, ident: int, sigma: float = 0.01) -> None:
+        """The jaws closed beside track `ident`'s cutting and may have pushed or turned it: its position is
+        known no better than `sigma` (m), and its yaw not at all, until frames tell them again. The track
+        keeps its identity (the gate widens with the covariance), and is no target until it is certain."""
+        for t in self._tracks:
+            if t.ident == ident:
+                t.kf.P[:2, :2] = np.maximum(t.kf.P[:2, :2], sigma**2 * np.eye(2))
+                t.yaw, t.yaw_sigma, t.yaw_samples = math.nan, math.pi, []
+
     def predict(self, ident: int, stamp: float) -> TrackState:
         """Where track `ident` will be at `stamp` (its covariance grown accordingly); KeyError if unknown."""
         for t in self._tracks:

@@ -165,6 +165,9 @@ class _Untaken:
     def retire(self, ident: int) -> None:
         self.tracker.retire(ident)
 
+    def disturb(self, ident: int) -> None:
+        self.tracker.disturb(ident)
+
 
 def _iou(a: list[float], b: list[float]) -> float:
     w = min(a[2], b[2]) - max(a[0], b[0])
@@ -224,11 +227,20 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
                            error_m=float(np.linalg.norm(np.array(xyz) - np.array(t["xyz"]))))
             target_rows.append(row)
 
-    # The cell retired each track whose cutting it gripped; the replay does the same, from the first frame
-    # taken after the grasp.
-    grasps = sorted((c["t_grasp"], c["track"]) for c in ctx.cuttings
-                    if c.get("outcome") != "missed" and isinstance(c.get("t_grasp"), (int, float))
-                    and math.isfinite(c["t_grasp"]))
+    # The cell retired each track whose cutting it gripped, and made one whose grasp missed a target again
+    # (while it had retries left); the replay does the same before the first frame the cell had not yet seen
+    # when the jaws closed (older recordings: the first taken after the grasp).
+    grasps, tries = [], {}
+    for c in sorted((c for c in ctx.cuttings if isinstance(c.get("t_grasp"), (int, float))
+                     and math.isfinite(c["t_grasp"])), key=lambda c: c["t_grasp"]):
+        seen = c.get("tracks_stamp")
+        before = seen + 1e-9 if isinstance(seen, (int, float)) and math.isfinite(seen) else c["t_grasp"] - 1e-9
+        if c.get("outcome") != "missed":
+            grasps.append((before, c["track"], "retire"))
+        else:
+            tries[c["track"]] = tries.get(c["track"], 0) + 1
+            if tries[c["track"]] <= cycle.cc.retries:
+                grasps.append((before, c["track"], "disturb"))
     src = ReplaySource(path)
     frames = compared = identical = n_rec = n_new = 0
     gained_all = lost_all = 0
@@ -247,8 +259,13 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
             dets = detector.detect(frame.rgb)
             t1 = time.perf_counter()
             obs = loc.observe(dets, frame.depth, frame.stamp)
-            while grasps and grasps[0][0] <= frame.stamp:
-                tracker.retire(grasps.pop(0)[1])
+            while grasps and grasps[0][0] < frame.stamp:
+                _, ident, what = grasps.pop(0)
+                if what == "retire":
+                    tracker.retire(ident)
+                else:
+                    tracker.disturb(ident)
+                    taken.discard(ident)
             tracker.update(obs, frame.stamp)
             t2 = time.perf_counter()
             det_ms.append((t1 - t0) * 1e3)

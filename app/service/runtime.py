@@ -237,7 +237,8 @@ class Service:
             "tray": {"id": book.tray_id, "cells": book.cells, "planted": book.count(PLANTED),
                      "failed": book.count(FAILED), "unknown": book.count(UNKNOWN), "empty": book.count(EMPTY),
                      "next_cell": next_cell},
-            "cuttings": {"handled": len(c.records), "planted": sum(r.outcome == "planted" for r in c.records)},
+            "cuttings": {"handled": len({r.track for r in c.records}),  # a miss gone for again counts once
+                         "planted": sum(r.outcome == "planted" for r in c.records)},
             "stopping": self._stop_phase is not None,
             "_at": time.monotonic(),
         }

@@ -164,9 +164,11 @@ class SimCell:
         self._valves: dict[str, bool] = {}
 
     def handled(self) -> int:
-        return len(self.cycle.records)
+        """Cuttings gone for (a miss gone for again counts once)."""
+        return len({r.track for r in self.cycle.records})
 
     def done(self) -> bool:
+        # A last cutting whose grasp missed ends the run there: it counts as missed, not gone for again.
         return self.handled() >= self.sc.cuttings or self.t >= self.sc.time_limit
 
     def step(self) -> None:
@@ -223,8 +225,11 @@ def run(cfg: CellConfig, detector, sc: SimConfig, workdir: Path, progress: bool 
 
 def report(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, t_end: float,
            passed: int = 0) -> dict:
-    done = [r for r in records if r.outcome == "planted"]
-    n = len(records)
+    # Per cutting, its last attempt: one missed and then gone for again and stuck is stuck.
+    last = {r.track: r for r in records}
+    tries = {k: sum(r.track == k for r in records) for k in last}
+    done = sorted((r for r in last.values() if r.outcome == "planted"), key=lambda r: r.t_end)
+    n = len(last)
     ends = [r.t_end for r in done]
     cycles = np.diff([records[0].t_start, *ends]) if done else np.array([])
     depth_ok = [stuck_r["depth_ok"] for stuck_r in results]
@@ -261,6 +266,7 @@ def report(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, t
         "lower_bound_s": float(np.mean(lb)) if lb else math.nan,
         "planted": len(done),
         "handled": n,
+        "retried": sum(k > 1 for k in tries.values()),  # cuttings gone for again after a miss
         # Cuttings that left the belt without reaching the tray: off its end, or taken away by hand from a
         # stopped belt; the ones never gone for and the ones whose grasp missed.
         "passed_unpicked": passed,
