@@ -44,8 +44,8 @@ PLANNERS = ("topp", "ruckig", "pso")  # what motion.planner may name; the others
 CLEARANCES = (1.0, 2.0, 3.0)
 # Turns of the insertion about the vertical (layout.insertion_pose): upright, the cutting does not mind how
 # it is turned about its stem (leaning, its lean turns too), and the right turn spares the wrist: on average
-# the transfer is about 0.11 s shorter and the approach after it 0.06 s. Beyond ±90° the wrist would lead.
-TURNS = np.radians(np.arange(-90.0, 91.0, 15.0))
+# the transfer is about 0.12 s shorter and the approach after it 0.05 s. Beyond ±90° the wrist would lead.
+TURNS = np.radians(np.arange(-90.0, 91.0, 10.0))
 RANKED = 3  # clear candidates kept; the first is nearly always planned clear from where the jaws closed
 
 
