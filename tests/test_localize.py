@@ -179,3 +179,31 @@ def test_one_wrongly_paired_stem_end_does_not_turn_the_tracks_yaw():
         tracker.update([CuttingObservation(wp, yaw, 0.02, None, k / 10)], k / 10)
         (s,) = tracker.tracks()
         assert abs(math.degrees(s.yaw) - 5.0) < 1.0
+
+
+def test_a_cutting_the_jaws_pushed_aside_keeps_its_track_and_is_confirmed_afresh():
+    from app.perception.localize import CuttingObservation, WorldPoint
+
+    speed, sigma = 0.05, 0.0006
+    tracker = Tracker(TrackerConfig(belt_speed_prior=speed))
+
+    def obs(x: float, y: float, t: float) -> CuttingObservation:
+        wp = WorldPoint(np.array([x + speed * t, y, 0.2024]), np.diag([sigma**2, sigma**2, 1e-8]), PETIOLE, 0.9,
+                        (0.0, 0.0), "fused", 49)
+        return CuttingObservation(wp, math.radians(5.0), 0.02, None, t)
+
+    for k in range(10):  # the target, 10 frames a second
+        tracker.update([obs(0.10, 0.32, k / 10)], k / 10)
+    (target,) = [s.ident for s in tracker.tracks()]
+    # The jaws push it 9 mm aside; one frame sees it there before the miss is known.
+    tracker.update([obs(0.10, 0.329, 1.0)], 1.0)
+    tracker.disturb(target)
+    # As the arm rises it hides the pushed cutting for a frame and shows a neighbour 20 mm from where the
+    # target was: the track, its gate wide, must not take the neighbour.
+    tracker.update([obs(0.10, 0.34, 1.1)], 1.1)
+    for k in range(12, 16):
+        tracker.update([obs(0.10, 0.329, k / 10), obs(0.10, 0.34, k / 10)], k / 10)
+        mine = {s.ident: s for s in tracker.tracks()}[target]
+        assert mine.confirmed == (k >= 14)  # three fresh frames, then a target again
+    assert mine.xy[1] == pytest.approx(0.329, abs=0.001)
+    assert len(tracker.tracks()) == 2  # the neighbour's, and no third born on the pushed cutting

@@ -8,9 +8,11 @@ Running, per cutting: approach (from where the last insertion ended, through a r
 above the target, down to the grasp pose where the cutting will be when the gripper arrives), close the
 gripper, transfer (through a lift point and a point above the tray cell, down to the insertion pose at the
 stem length this cutting was seen to have, turned about the vertical as gets it there soonest), push,
-release — and straight on to the next cutting. There is no return to zero: the next target and its approach
-are computed while the current cutting is carried to the tray, and the transfer's candidate turns while the
-arm goes for the cutting; at the grasp only the transfer itself is planned.
+release — and straight on to the next cutting. There is no return to zero: the next target and its
+approach are computed while the current cutting is carried to the tray, and the transfer's candidate turns
+while the arm goes for the cutting; at the grasp only the transfer itself is planned. Jaws that close on
+nothing open and rise straight up, and the cutting, perhaps pushed aside, is gone for again once the
+tracker has found it afresh.
 """
 
 from __future__ import annotations
@@ -140,6 +142,7 @@ class CuttingRecord:
     turn: float = math.nan  # rad, of the insertion about the vertical (layout.insertion_pose)
     rank_s: float = math.nan  # s computing the transfer's candidates, while the arm went for the cutting
     tracks_stamp: float = math.nan  # stamp of the newest frame in the tracks when the jaws closed
+    retry: bool = False  # missed, and to be gone for again (its track disturbed, a target once more)
     lower_bound_s: float = math.nan
 
 
@@ -493,13 +496,14 @@ class Cycle:
             rec.outcome = "missed"
             self.arm.set_valve("gripper", False)
             self.book.release(rec.cell)
-            self._record(now)
-            self.phase = "released"
             # Still on the belt, perhaps pushed aside: gone for again once frames have found it, `retries` times.
             self._attempts[rec.track] = self._attempts.get(rec.track, 0) + 1
             if self._attempts[rec.track] <= self.cc.retries:
                 self.tracker.disturb(rec.track)
                 self._taken.discard(rec.track)
+                rec.retry = True
+            self._record(now)
+            self.phase = "released"
             return
         # The cutting is off the belt: one laid where it lay (a belt standing still) is another cutting.
         self.tracker.retire(rec.track)

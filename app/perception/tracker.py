@@ -28,6 +28,7 @@ class TrackerConfig:
     belt_outlier: float = 0.01  # m/s off the median: not riding the belt
     gate_sigmas: float = 4.0
     gate_floor: float = 0.006  # m: never gate tighter than this
+    gate_cap: float = 0.015  # m: nor wider: no cutting moves further between frames, a neighbour may lie this near
     confirm_hits: int = 3
     max_misses: int = 8
     yaw_window: int = 15  # frames of yaw kept per track
@@ -170,7 +171,8 @@ class Tracker:
                     s_tot = s + o.petiole.cov[:2, :2]
                     r = o.petiole.xyz[:2] - t.kf.x[:2]
                     m2 = float(r @ np.linalg.solve(s_tot, r))
-                    if m2 <= self.cfg.gate_sigmas**2 or np.linalg.norm(r) <= self.cfg.gate_floor:
+                    d = float(np.linalg.norm(r))
+                    if (m2 <= self.cfg.gate_sigmas**2 or d <= self.cfg.gate_floor) and d <= self.cfg.gate_cap:
                         cost[i, j] = m2
             rows, cols = linear_sum_assignment(cost)
             for i, j in zip(rows, cols, strict=True):
@@ -224,11 +226,18 @@ class Tracker:
     def disturb(self, ident: int, sigma: float = 0.01) -> None:
         """The jaws closed beside track `ident`'s cutting and may have pushed or turned it: its position is
         known no better than `sigma` (m), and its yaw not at all, until frames tell them again. The track
-        keeps its identity (the gate widens with the covariance), and is no target until it is certain."""
+        keeps its identity (the gate widens with the covariance, up to gate_cap) and is no target until
+        confirmed afresh by new frames, the jaws gone. A track born near it since the jaws closed is the
+        pushed cutting seen early, and goes."""
         for t in self._tracks:
-            if t.ident == ident:
-                t.kf.P[:2, :2] = np.maximum(t.kf.P[:2, :2], sigma**2 * np.eye(2))
+            if t.ident == ident and not t.retired:
+                p = t.kf.P[:2, :2]
+                t.kf.P[:2, :2] = p + max(0.0, sigma**2 - float(np.linalg.eigvalsh(p).min())) * np.eye(2)
                 t.yaw, t.yaw_sigma, t.yaw_samples = math.nan, math.pi, []
+                t.hits, t.confirmed = 0, False
+                self._tracks = [u for u in self._tracks if u is t or u.confirmed
+                                or np.linalg.norm(u.kf.x[:2] - t.kf.x[:2]) > self.cfg.gate_cap]
+                return
 
     def predict(self, ident: int, stamp: float) -> TrackState:
         """Where track `ident` will be at `stamp` (its covariance grown accordingly); KeyError if unknown."""

@@ -230,17 +230,15 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
     # The cell retired each track whose cutting it gripped, and made one whose grasp missed a target again
     # (while it had retries left); the replay does the same before the first frame the cell had not yet seen
     # when the jaws closed (older recordings: the first taken after the grasp).
-    grasps, tries = [], {}
+    grasps = []
     for c in sorted((c for c in ctx.cuttings if isinstance(c.get("t_grasp"), (int, float))
                      and math.isfinite(c["t_grasp"])), key=lambda c: c["t_grasp"]):
         seen = c.get("tracks_stamp")
         before = seen + 1e-9 if isinstance(seen, (int, float)) and math.isfinite(seen) else c["t_grasp"] - 1e-9
         if c.get("outcome") != "missed":
             grasps.append((before, c["track"], "retire"))
-        else:
-            tries[c["track"]] = tries.get(c["track"], 0) + 1
-            if tries[c["track"]] <= cycle.cc.retries:
-                grasps.append((before, c["track"], "disturb"))
+        elif c.get("retry"):  # as the cell decided (recordings before retries have no such key)
+            grasps.append((before, c["track"], "disturb"))
     src = ReplaySource(path)
     frames = compared = identical = n_rec = n_new = 0
     gained_all = lost_all = 0
@@ -292,9 +290,10 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
         if progress:
             sys.stderr.write("\n")
     errors = [r["error_m"] for r in target_rows if r["error_m"] is not None]
-    by_track = {r["recorded_track"]: r for r in target_rows}
+    # Each attempt's own target: a cutting gone for again has one per attempt.
+    by_start = {(r["recorded_track"], r["stamp"]): r for r in target_rows}
     missed = [{"track": c["track"], "cell": c.get("cell"), "outcome": c["outcome"],
-               "replayed_target_error_m": by_track.get(c["track"], {}).get("error_m")}
+               "replayed_target_error_m": by_start.get((c["track"], c.get("t_start")), {}).get("error_m")}
               for c in ctx.cuttings if c.get("outcome") != "planted"]
 
     def q(v: list[float], p: float) -> float | None:
