@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import sys
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -227,7 +228,7 @@ def report(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, t
            passed: int = 0) -> dict:
     # Per cutting, its last attempt: one missed and then gone for again and stuck is stuck.
     last = {r.track: r for r in records}
-    tries = {k: sum(r.track == k for r in records) for k in last}
+    tries = Counter(r.track for r in records)
     done = sorted((r for r in last.values() if r.outcome == "planted"), key=lambda r: r.t_end)
     n = len(last)
     ends = [r.t_end for r in done]
