@@ -60,7 +60,7 @@ def test_a_cutting_that_falls_from_the_gripper_is_counted_and_the_cell_goes_on(d
     assert '"planted"' not in book and '"reserved"' not in book  # the cells were given back
 
 
-def _until(c: cell.SimCell, cond, limit_s: float) -> bool:
+def _until(c: cell.TwinRun, cond, limit_s: float) -> bool:
     end = c.t + limit_s
     while c.t < end:
         c.step()
@@ -74,10 +74,10 @@ def test_pause_holds_between_cuttings_and_a_full_tray_waits_for_tray_replaced(de
 
     base = config.load()
     cfg = replace(base, tray=replace(base.tray, rows=1, cols=2))  # a two-cell tray fills after two cuttings
-    c = cell.SimCell(cfg, detector, cell.SimConfig(cuttings=3, seed=4), tmp_path)
+    c = cell.TwinRun(cfg, detector, cell.SimConfig(cuttings=3, seed=4), tmp_path)
     try:
         cy = c.cycle
-        cy.start(0.0)
+        c.start()
         assert _until(c, lambda: len(cy.records) == 1, 30.0)
         cy.pause()
         assert _until(c, lambda: cy.state == "paused" and cy.phase in ("released", "wait"), 10.0)
@@ -100,12 +100,12 @@ def test_pause_holds_between_cuttings_and_a_full_tray_waits_for_tray_replaced(de
 
 def test_a_grasp_that_closes_on_nothing_is_counted_the_jaws_rise_clear_and_the_cell_goes_on(detector, tmp_path):
     # A finger pushes every cutting aside as the jaws close: each grasp, and each second try, closes on nothing.
-    c = cell.SimCell(config.load(), detector, cell.SimConfig(cuttings=2, seed=0, nudge_probability=1.0), tmp_path)
+    c = cell.TwinRun(config.load(), detector, cell.SimConfig(cuttings=2, seed=0, nudge_probability=1.0), tmp_path)
     played = []
     play = c.arm.play
     c.arm.play = lambda traj: (played.append((len(c.cycle.records), traj)), play(traj))[1]
     try:
-        c.cycle.start(0.0)
+        c.start()
         assert _until(c, c.done, 60.0)
         rep = c.report()
     finally:
@@ -126,9 +126,9 @@ def test_a_grasp_that_closes_on_nothing_is_counted_the_jaws_rise_clear_and_the_c
 
 
 def test_a_cutting_pushed_aside_by_the_jaws_is_found_again_and_stuck(detector, tmp_path):
-    c = cell.SimCell(config.load(), detector, cell.SimConfig(cuttings=2, seed=0, nudge_probability=1.0), tmp_path)
+    c = cell.TwinRun(config.load(), detector, cell.SimConfig(cuttings=2, seed=0, nudge_probability=1.0), tmp_path)
     try:
-        c.cycle.start(0.0)
+        c.start()
         assert _until(c, lambda: len(c.cycle.records) == 1, 30.0)  # the first grasp pushed it aside
         c.world.wc = replace(c.world.wc, nudge_probability=0.0)
         assert _until(c, c.done, 60.0)

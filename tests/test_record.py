@@ -70,9 +70,9 @@ def sim_recording(cfg, tmp_path_factory):
     path = tmp / "run.mcap"
     det = PixelKeyedDetector()
     rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
-    cell = sim_cell.SimCell(cfg, det, sim_cell.SimConfig(cuttings=1, seed=4), tmp / "work", sink=rec)
+    cell = sim_cell.TwinRun(cfg, det, sim_cell.SimConfig(cuttings=1, seed=4), tmp / "work", sink=rec)
     det.watch(cell.camera)
-    cell.cycle.start(0.0)
+    cell.start()
     try:
         while not cell.done():
             cell.step()
@@ -168,10 +168,10 @@ def test_a_replay_goes_for_a_missed_cutting_again_as_the_cell_did(cfg, tmp_path)
     path = tmp_path / "retry.mcap"
     det = PixelKeyedDetector()
     rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
-    cell = sim_cell.SimCell(cfg, det, sim_cell.SimConfig(cuttings=2, seed=4, nudge_probability=1.0), tmp_path / "w",
+    cell = sim_cell.TwinRun(cfg, det, sim_cell.SimConfig(cuttings=2, seed=4, nudge_probability=1.0), tmp_path / "w",
                             sink=rec)
     det.watch(cell.camera)
-    cell.cycle.start(0.0)
+    cell.start()
     try:
         while not cell.cycle.records and cell.t < 30.0:
             cell.step()

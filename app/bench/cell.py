@@ -1,4 +1,7 @@
-"""python -m app bench cell: the standard 32-cutting tray on the simulated cell; the report as one JSON object."""
+"""python -m app bench cell: the standard 32-cutting tray on the simulated cell; the report as one JSON object.
+
+Lockstep on simulated time by default (deterministic for a seed); `--threaded` runs the composition the
+service ships, on the twin in real time (the report adds `wall_s` and the world's rate against real time)."""
 
 from __future__ import annotations
 
@@ -16,6 +19,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--disordered", action="store_true")
     p.add_argument("--weights", default=None)
+    p.add_argument("--threaded", action="store_true", help="the service's threads in real time, not lockstep")
     args = p.parse_args(argv)
     from app.cli import open_detector
     from app.sim import cell
@@ -24,6 +28,6 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     det = open_detector(args.weights)
     with tempfile.TemporaryDirectory() as tmp:
         rep = cell.run(cfg, det, cell.SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered),
-                       Path(tmp), progress=False)
+                       Path(tmp), progress=False, threaded=args.threaded)
     print(json.dumps(rep))
     return 0

@@ -3,6 +3,13 @@
 from __future__ import annotations
 
 import math
+from collections import Counter
+
+import numpy as np
+
+from app import layout
+from app.cell.cycle import CuttingRecord
+from app.config import CellConfig
 
 # Su et al. 2024, Tables 6–8: means over 10 groups.
 PAPER = {
@@ -51,3 +58,58 @@ def table(report: dict, title: str = "simulated cell") -> str:
     if "passed_unpicked" in report:
         lines.append(f"{'left the belt unstuck':34} {'':>9} {report['passed_unpicked']:>9}")
     return "\n".join(lines)
+
+
+def figures(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, t_end: float,
+            passed: int = 0) -> dict:
+    """The cell's figures from its cutting records and, per insertion, what the medium got (the twin's truth:
+    depth, inclination, damage, where the cut end went); t_end is the run's length in the plant's time."""
+    # Per cutting, its last attempt: one missed and then gone for again and stuck is stuck.
+    last = {r.track: r for r in records}
+    tries = Counter(r.track for r in records)
+    done = sorted((r for r in last.values() if r.outcome == "planted"), key=lambda r: r.t_end)
+    n = len(last)
+    ends = [r.t_end for r in done]
+    cycles = np.diff([records[0].t_start, *ends]) if done else np.array([])
+    depth_ok = [stuck_r["depth_ok"] for stuck_r in results]
+    vert_ok = [stuck_r["vertical_ok"] for stuck_r in results]
+    damaged = [stuck_r["damaged"] for stuck_r in results]
+    grasp_err = np.array([[abs(a) for a in r["grasp_error"]] for r in results]) if results else np.zeros((0, 3))
+    lb = [r.lower_bound_s for r in done if math.isfinite(r.lower_bound_s)]
+    # Insertion error: where the cut end went against the nearest cell centre at the configured depth.
+    cells = layout.tray_cells(cfg)
+    ins_err = []
+    for r in results:
+        e = np.array(r["stem_end_xyz"])
+        c = cells[int(np.argmin(np.linalg.norm(cells[:, :2] - e[:2], axis=1)))]
+        ins_err.append(np.abs(e - (c - np.array([0.0, 0.0, cfg.insertion.depth]))))
+    ins_err = np.array(ins_err).reshape(-1, 3)
+    grasp_s = [r.t_grasp - r.t_start for r in done]
+    insert_s = [r.t_insert - r.t_grasp for r in done]
+    cycle_s = float(np.mean(cycles)) if len(cycles) else math.nan
+    out = {
+        "cycle_s": cycle_s,
+        "grasp_s": float(np.mean(grasp_s)) if grasp_s else math.nan,
+        "insert_s": float(np.mean(insert_s)) if insert_s else math.nan,
+        "other_s": cycle_s - (float(np.mean(grasp_s)) + float(np.mean(insert_s))) if grasp_s else math.nan,
+        "grasp_err_mm": {k: 1000 * float(grasp_err[:, i].mean()) if len(grasp_err) else math.nan
+                         for i, k in enumerate("xyz")},
+        "insert_err_mm": {k: 1000 * float(ins_err[:, i].mean()) if len(ins_err) else math.nan
+                          for i, k in enumerate("xyz")},
+        "depth_ok_pct": 100.0 * float(np.mean(depth_ok)) if depth_ok else math.nan,
+        "vertical_ok_pct": 100.0 * float(np.mean(vert_ok)) if vert_ok else math.nan,
+        # Missed: every cutting the cell went for and did not stick (jaws closed on nothing, or it fell).
+        "missed_pct": 100.0 * (n - len(done)) / n if n else math.nan,
+        "damage_pct": 100.0 * float(np.mean(damaged)) if damaged else math.nan,
+        "per_hour": 3600.0 / cycle_s if cycle_s and math.isfinite(cycle_s) else 0.0,
+        "lower_bound_s": float(np.mean(lb)) if lb else math.nan,
+        "planted": len(done),
+        "handled": n,
+        "retried": sum(k > 1 for k in tries.values()),  # cuttings gone for again after a miss
+        # Cuttings that left the belt without reaching the tray: off its end, or taken away by hand from a
+        # stopped belt; the ones never gone for and the ones whose grasp missed.
+        "passed_unpicked": passed,
+        "sim_time_s": t_end,
+        "depths_mm": [1000 * r["depth_m"] for r in results],
+    }
+    return out

@@ -107,6 +107,22 @@ def realtime(priority: int, who: str) -> bool:
     return True
 
 
+BOOST_NICE = -10  # a thread that must not sit preempted holding the GIL while the loop waits for it
+
+
+def boost(who: str, nice: int = BOOST_NICE) -> bool:
+    """Give the calling thread a larger share of a busy CPU than other processes' (a negative nice value), not
+    real-time priority: a CPU-bound thread at SCHED_FIFO would run into the kernel's real-time throttling,
+    which then stalls the control loop too. False where the OS refuses."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except (OSError, AttributeError) as e:
+        if nice:
+            log.warning("%s: nice %d refused (%s)", who, nice, e)
+        return False
+    return True
+
+
 class ControlLoop:
     def __init__(self, settings: ControlSettings, master: Master, valves: Valves, clock: Clock,
                  timing_capacity: int = 1 << 16) -> None:
@@ -436,9 +452,17 @@ class ControlLoop:
                 self._history.append(q_actual)
                 log.info("control: all drives enabled, holding")
             return cws, q_actual
-        if self.mode is Mode.DISABLING and all(st is not State.OPERATION_ENABLED for st in states):
-            self.mode = Mode.DISABLED
-            log.info("control: drives disabled")
+        if self.mode is Mode.DISABLING:
+            # A drive that no longer reports says nothing by its last statusword: it is not waited for (our
+            # heartbeat stops with this thread, and its own consumer then quick-stops it).
+            stale = [j for j, age in enumerate(self.master.feedback_age) if age > self.settings.feedback_timeout]
+            if all(st is not State.OPERATION_ENABLED or j in stale for j, st in enumerate(states)):
+                self.mode = Mode.DISABLED
+                if stale:
+                    log.warning("control: drives disabled; no report from joint(s) %s, which stop on their own "
+                                "heartbeat watch", ", ".join(str(j + 1) for j in stale))
+                else:
+                    log.info("control: drives disabled")
         if self.mode in (Mode.DISABLED, Mode.DISABLING):
             return [cia402.CW_DISABLE_VOLTAGE] * n, q_actual
         if self.mode is Mode.FAULTED:

@@ -26,9 +26,9 @@ from google.protobuf.message import DecodeError
 
 from app import calibration, config
 from app.calibration import CameraInfo
+from app.perception import pipeline
 from app.perception.frame import Frame
-from app.perception.localize import Localizer, LocalizerConfig
-from app.perception.tracker import Tracker, TrackerConfig
+from app.perception.tracker import Tracker
 from app.record import topics
 from app.record.reader import Recorded, Recording, RecordingError
 
@@ -197,19 +197,19 @@ def compare_detections(recorded: list[dict], replayed: list[dict]) -> tuple[list
 def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, progress: bool = False) -> dict:
     """Replay a recording through `detector` (weights with SHA-256 `weights_sha`). The report's keys
     other than `timing` depend only on the file and the weights."""
-    from app.cell.cycle import Cycle
+    from app.cell.assembly import make_cycle
     from app.kinematics.model import ArmModel
-    from app.record.sink import NullSink
 
     rec = Recording.open(path)
     ctx = _context(rec)
     cfg = ctx.cfg
     # The perception chain as the cell builds it, from the recorded configuration and calibration.
-    loc = Localizer(ctx.camera, ctx.T_base_camera, LocalizerConfig(cfg.belt.height))
-    tracker = Tracker(TrackerConfig(belt_speed_prior=cfg.belt.speed))
+    pipe = pipeline.Pipeline(detector, pipeline.localizer(cfg, ctx.camera, ctx.T_base_camera))
+    tracker = pipeline.tracker(cfg)
     taken: set[int] = set()
-    # The choice needs neither an arm nor a tray book: tracks, joints and times only.
-    cycle = Cycle(cfg, ArmModel.from_config(cfg), None, _Untaken(tracker, taken), None, sink=NullSink())
+    # The choice needs neither an arm nor a tray book: tracks, joints and times only; the cell's geometry
+    # (the camera's mount where the recorded calibration puts it) refuses what the live cell refused.
+    cycle = make_cycle(cfg, ArmModel.from_config(cfg), None, _Untaken(tracker, taken), None, ctx.T_base_camera)
     pending = [t for t in ctx.targets if "q_from" in t and "leave_s" in t and "tracks_stamp" in t]
     target_rows: list[dict] = []
 
@@ -253,10 +253,9 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
                 stamp0 = frame.stamp if stamp0 is None else stamp0
                 time.sleep(max(0.0, (frame.stamp - stamp0) - (time.monotonic() - t_wall0)))
             choose_due(frame.stamp, inclusive=False)
-            t0 = time.perf_counter()
-            dets = detector.detect(frame.rgb)
+            got = pipe.process(frame)
+            dets = got.detections
             t1 = time.perf_counter()
-            obs = loc.observe(dets, frame.depth, frame.stamp)
             while grasps and grasps[0][0] < frame.stamp:
                 _, ident, what = grasps.pop(0)
                 if what == "retire":
@@ -264,10 +263,10 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
                 else:
                     tracker.disturb(ident)
                     taken.discard(ident)
-            tracker.update(obs, frame.stamp)
+            tracker.update(got.observations, frame.stamp)
             t2 = time.perf_counter()
-            det_ms.append((t1 - t0) * 1e3)
-            chain_ms.append((t2 - t1) * 1e3)
+            det_ms.append(got.detect_s * 1e3)
+            chain_ms.append((got.chain_s - got.detect_s + t2 - t1) * 1e3)
             choose_due(frame.stamp, inclusive=True)
             new = [topics.detection_dict(d) for d in dets]
             old = ctx.detections.get(frame.seq)

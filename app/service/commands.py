@@ -47,6 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--cuttings", type=int, default=32, help="sim: cuttings (3× as many fed)")
     s.add_argument("--seed", type=int, default=0, help="sim: the twin's seed")
     s.add_argument("--disordered", action="store_true", help="sim: cuttings at any yaw, touching")
+    s.add_argument("--threaded", action="store_true",
+                   help="sim: the twin in real time under the service's threads (default: lockstep, paced)")
     s.set_defaults(func=cmd_serve)
 
     from app.service.ctlsocket import COMMANDS
@@ -189,12 +191,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
         log.info("recording to %s", sink.path)
         notifier.status("starting: bus and drives")
         try:
-            cell, loop, healthy = _compose(cfg, s, source, detector, sink, args)
+            cell = _compose(cfg, s, source, detector, sink, camera, args)
         except BaseException:
             sink.close()
             raise
         source = None  # the cell owns it now
-        service = Service(cell, loop, s, sink, notifier, healthy)
+        service = Service(cell, s, sink, notifier)
         server = ControlServer(s.socket, s.socket_group, service.handle)
         try:
             server.start()
@@ -217,15 +219,40 @@ def cmd_serve(args: argparse.Namespace) -> int:
             source.close()
 
 
-def _compose(cfg, s, source, detector, sink: Sink, args: argparse.Namespace):
-    """(cell, its control loop, a health check) for the configured mode."""
+def _compose(cfg, s, source, detector, sink: Sink, camera, args: argparse.Namespace):
+    """The one assembly on the configured plant's parts, under its scheduler: the line's in real time; the
+    twin's in real time with --threaded, else lockstep paced to the wall clock by the service. A failure on
+    the way closes what was opened, in reverse order (the camera too)."""
+    from app import calibration
+    from app.cell.assembly import Calibration, Cell
+    from app.cell.schedule import Lockstep, RealTime
+
+    calib = Calibration(camera, calibration.load_handeye(s.handeye).T_base_camera)
+    plant = None
     if s.mode == "sim":
-        from app.sim.cell import SimCell, SimConfig
+        from app.sim.cell import twin_parts
+        from app.sim.plant import SimConfig, TwinPlant, TwinProcess
 
         sc = SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered)
-        cell = SimCell(cfg, detector, sc, s.data_dir, sink=sink, fresh=False)  # the tray book survives
-        return cell, cell.arm.rig.loop, None
-    from app.service.hardware import HardwareCell
+        plant = TwinProcess(cfg, sc) if args.threaded else TwinPlant(cfg, sc)
+        parts = twin_parts(plant)
+    else:
+        from app.service.hardware import line_parts
 
-    cell = HardwareCell(cfg, s, source, detector, sink)
-    return cell, cell.loop, cell.healthy
+        try:
+            parts = line_parts(cfg, source)
+        except BaseException:
+            source.close()
+            raise
+    try:
+        cell = Cell(cfg, parts, detector, calib, s.data_dir, sink)  # the tray book survives a restart
+    except BaseException:
+        parts.close()
+        raise
+    # Either scheduler closes cell and parts itself if the drives will not enable.
+    if plant is not None and not args.threaded:
+        return Lockstep(cell, plant, sc.frame_rate, sc.perception_latency)
+    scheduler = RealTime(cell)
+    if plant is not None:
+        plant.start_world()
+    return scheduler

@@ -15,7 +15,6 @@ import queue
 import signal
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any, Protocol
 
@@ -31,31 +30,34 @@ log = logging.getLogger("service")
 
 HANG_COMMAND = "sim-hang-loop"  # sim only, not offered by ctl: makes the loop hang, for the watchdog's test
 COMMAND_TIMEOUT = 2.0  # s the control socket waits for the loop to take a command
-MAX_LAG = 0.2  # s behind the wall clock before the sim stops trying to catch up (it slips instead)
-RATE_WINDOW = 2.0  # s of wall time over which the sim's speed against real time is measured
 ABORT_TIMEOUT = 5.0  # s for the controlled stop of an aborted cutting
+MAX_LAG = 0.2  # s behind the wall clock before a lockstep cell stops trying to catch up (it slips instead)
+RATE_WINDOW = 2.0  # s of wall time over which a lockstep cell's speed against real time is measured
 AT_REST = ("none", "wait", "released")  # phases in which the arm is not working on a cutting
 
 
 class ServedCell(Protocol):
-    """What the service steps: the simulated cell (app.sim.cell.SimCell) or the hardware cell."""
+    """What the service steps: the assembled cell under its real-time scheduler (app.cell.schedule.RealTime),
+    on the line's parts or the twin's."""
 
     cycle: Cycle
     book: TrayBook
-    t: float  # the cell's time of the next step (s)
+    loop: ControlLoop
+    t: float  # the cell's time of the next step (s, the monotonic clock)
 
     def step(self) -> None: ...
+
+    def healthy(self) -> bool: ...
 
     def close(self) -> None: ...
 
 
 class Service:
-    def __init__(self, cell: ServedCell, loop: ControlLoop, settings: ServiceSettings, sink: Sink,
-                 notifier: Notifier | None = None, healthy: Callable[[], bool] | None = None) -> None:
-        self.cell, self.loop, self.settings, self.sink = cell, loop, settings, sink
+    def __init__(self, cell: ServedCell, settings: ServiceSettings, sink: Sink,
+                 notifier: Notifier | None = None) -> None:
+        self.cell, self.loop, self.settings, self.sink = cell, cell.loop, settings, sink
         self.sim = settings.mode == "sim"
         self.notifier = notifier or Notifier()
-        self._healthy = healthy or (lambda: True)
         self._commands: queue.SimpleQueue[tuple[str, dict, threading.Event]] = queue.SimpleQueue()
         self._stop_requested = threading.Event()
         self._hang = threading.Event()
@@ -64,7 +66,7 @@ class Service:
         self._stop_phase: str | None = None
         self._stop_deadline = 0.0
         self._reset_pending = False
-        self._rate: float | None = None  # sim time per wall time over the last window
+        self._measured: float | None = None  # the cell's time per wall time over the last window
         self._recorded = len(cell.cycle.records)
         self._snapshot: dict[str, Any] = {}
         self._publish()
@@ -139,13 +141,15 @@ class Service:
                 self._last_step = now = time.monotonic()
                 self._after_step()
                 if now - mark_wall >= RATE_WINDOW:
-                    self._rate = (self.cell.t - mark_t) / (now - mark_wall)
+                    self._measured = (self.cell.t - mark_t) / (now - mark_wall)
                     mark_wall, mark_t = now, self.cell.t
+                # Paced to the wall clock: the real-time cell's t is the monotonic clock's, the lockstep twin's its
+                # simulated time; a late step is not made up with a burst of short ones.
                 ahead = wall0 + (self.cell.t - t0) - now
                 if ahead > 0:
                     time.sleep(ahead)
                 elif ahead < -MAX_LAG:
-                    wall0 -= ahead  # slip: never a burst of catching up
+                    wall0 -= ahead
         except Exception:
             log.exception("the cell loop failed; controlled stop")
             self.loop.request_stop("the cell loop failed")
@@ -223,6 +227,10 @@ class Service:
         self._recorded = len(c.records)
         self._publish()
 
+    def _rate(self) -> float | None:
+        """The sim's speed against real time over the last window (a lockstep twin may fall behind)."""
+        return self._measured if self.sim else None
+
     def _publish(self) -> None:
         c, st, book = self.cell.cycle, self.loop.status, self.cell.book
         try:
@@ -231,7 +239,7 @@ class Service:
             next_cell = None
         self._snapshot = {
             "mode": self.settings.mode, "state": c.state, "phase": c.phase, "waiting": c.waiting,
-            "t": round(self.cell.t, 3), "real_time": None if self._rate is None else round(self._rate, 3),
+            "t": round(self.cell.t, 3), "real_time": None if (rate := self._rate()) is None else round(rate, 3),
             "control": {"mode": st.mode.value, "fault": None if st.fault is None else str(st.fault),
                         "valves": asdict(st.valves)},
             "tray": {"id": book.tray_id, "cells": book.cells, "planted": book.count(PLANTED),
@@ -306,7 +314,7 @@ class Service:
         while not self._done.wait(every):
             if window is not None:
                 age = time.monotonic() - self._last_step
-                if age < window and self._healthy():
+                if age < window and self.cell.healthy():
                     self.notifier.watchdog()
                     stalled = False
                 elif not stalled:

@@ -18,6 +18,7 @@ import itertools
 import logging
 import math
 import queue
+import socket
 import struct
 import threading
 import time
@@ -35,6 +36,7 @@ from canopen.sdo import SdoAbortedError
 from app.control import cia402
 from app.control.cia402 import State
 from app.control.clock import Clock, ManualClock, MonotonicClock
+from app.control.fdbus import FdBus
 from app.control.loop import ControlLoop, Status, realtime
 from app.control.master import Master
 from app.control.settings import ControlSettings
@@ -151,12 +153,11 @@ class _TimedTask(ModifiableCyclicTaskABC):
         self.active = False
 
 
-class _NodeWire(VirtualBus):
+class _NodeSide:
     """The nodes' end of the wire: frames of a node whose link is cut never leave it; periodic frames are
     sent by the simulation thread (service)."""
 
-    def __init__(self, channel: str, clock: Clock) -> None:
-        super().__init__(channel=channel)
+    def _init_node_side(self, clock: Clock) -> None:
         self.clock = clock
         self.cut: set[int] = set()  # node-IDs
         self._timed: list[_TimedTask] = []
@@ -180,6 +181,22 @@ class _NodeWire(VirtualBus):
             if now >= task.next_ns:
                 self.send(task.messages[0])
                 task.next_ns = max(task.next_ns + task.period_ns, now)
+
+
+class _NodeWire(_NodeSide, VirtualBus):
+    """On python-can's virtual bus, in the cell's process."""
+
+    def __init__(self, channel: str, clock: Clock) -> None:
+        VirtualBus.__init__(self, channel=channel)
+        self._init_node_side(clock)
+
+
+class _NodeFdWire(_NodeSide, FdBus):
+    """Over a socket carrying struct can_frame, the master in another process."""
+
+    def __init__(self, sock: socket.socket, clock: Clock) -> None:
+        FdBus.__init__(self, sock, channel="sim-drives")
+        self._init_node_side(clock)
 
 
 class _MasterWire(VirtualBus):
@@ -614,17 +631,23 @@ class SimulatedDrives:
     """
 
     def __init__(self, settings: ControlSettings, q0: np.ndarray, clock: Clock, lag: float = 0.002,
-                 history: int = 1 << 15, realtime_priority: int = 0, sync_watchdog: float = SYNC_WATCHDOG) -> None:
+                 history: int = 1 << 15, realtime_priority: int = 0, sync_watchdog: float = SYNC_WATCHDOG,
+                 wire: socket.socket | None = None) -> None:
         """clock: the cell's one clock (a ManualClock for lockstep with step()); lag: the position loop's time
         constant (s); realtime_priority: SCHED_FIFO for the simulation thread, so the drives keep time as
         hardware would on a machine whose cores other processes share (0: normal priority); sync_watchdog:
-        periods without SYNC before an enabled drive gives the master up."""
+        periods without SYNC before an enabled drive gives the master up; wire: a socket to the master in another
+        process (app.control.fdbus), else a fresh virtual channel whose master end is `master_bus`."""
         self.clock = clock
         self.realtime_priority = realtime_priority
         b = settings.bus
-        channel = f"sim-cell-{next(_channels)}"
-        self.master_bus = _MasterWire(channel, clock)
-        self.wire = _NodeWire(channel, clock)
+        self.master_bus: _MasterWire | None = None
+        if wire is None:
+            channel = f"sim-cell-{next(_channels)}"
+            self.master_bus = _MasterWire(channel, clock)
+            self.wire: _NodeSide = _NodeWire(channel, clock)
+        else:
+            self.wire = _NodeFdWire(wire, clock)
         self.network = canopen.Network(self.wire)
         counts = b.scale.to_counts(q0)
         self.drives = [SimDrive(n, self.network, b.master_node, float(c), lag,
@@ -638,6 +661,8 @@ class SimulatedDrives:
         self.by_id = {n.id: n for n in self.nodes}
         self.master_node = b.master_node
         self._actions: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
+        # Called on the simulation thread after each wake-up's frames: a plant's world answering the outputs.
+        self.after_frames: Callable[[], None] | None = None
         self._running = threading.Event()
         self._thread: threading.Thread | None = None
         for n in self.nodes:  # power on
@@ -655,7 +680,8 @@ class SimulatedDrives:
         for n in self.nodes:
             n.node.nmt.stop_heartbeat()
         self.wire.shutdown()
-        self.master_bus.shutdown()
+        if self.master_bus is not None:
+            self.master_bus.shutdown()
 
     def __enter__(self) -> SimulatedDrives:
         self.start()
@@ -672,6 +698,8 @@ class SimulatedDrives:
             msg = self.wire.recv(tick)
             self._run_actions()
             self._take(msg)
+            if self.after_frames is not None:
+                self.after_frames()
 
     def _run_actions(self) -> None:
         while True:
@@ -772,8 +800,9 @@ class SimulatedDrives:
 
     def heal(self) -> None:
         """Undo every injected fault."""
-        self.master_bus.bus_off = False
-        self.master_bus.stall_ns = 0
+        if self.master_bus is not None:
+            self.master_bus.bus_off = False
+            self.master_bus.stall_ns = 0
 
         def undo() -> None:
             self.wire.cut.clear()

@@ -1,0 +1,80 @@
+"""A python-can bus over a socket that carries Linux's `struct can_frame`, 16 bytes a frame: a CAN_RAW socket
+speaks it on the line, and either end of a socket pair speaks it between two processes, as the twin's drives
+answer the cell from their own process (this machine's kernel may have no vcan)."""
+
+from __future__ import annotations
+
+import select
+import socket
+import struct
+import time
+
+import can
+
+CAN_FRAME = struct.Struct("=IB3x8s")  # can_id (with the EFF/RTR/ERR flags), dlc, padding, data
+CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
+
+
+def pack(msg: can.Message) -> bytes:
+    can_id = msg.arbitration_id
+    if msg.is_extended_id:
+        can_id |= CAN_EFF_FLAG
+    if msg.is_remote_frame:
+        can_id |= CAN_RTR_FLAG
+    if msg.is_error_frame:
+        can_id |= CAN_ERR_FLAG
+    return CAN_FRAME.pack(can_id, msg.dlc, bytes(msg.data).ljust(8, b"\0"))
+
+
+def unpack(data: bytes, timestamp: float) -> can.Message:
+    can_id, dlc, payload = CAN_FRAME.unpack(data)
+    extended = bool(can_id & CAN_EFF_FLAG)
+    return can.Message(timestamp=timestamp, arbitration_id=can_id & (0x1FFFFFFF if extended else 0x7FF),
+                       is_extended_id=extended, is_remote_frame=bool(can_id & CAN_RTR_FLAG),
+                       is_error_frame=bool(can_id & CAN_ERR_FLAG), dlc=dlc, data=payload[:dlc])
+
+
+class FdBus(can.BusABC):
+    """Frames over a connected datagram or seqpacket socket (one frame per datagram)."""
+
+    def __init__(self, sock: socket.socket, channel: str = "fd", **kwargs) -> None:
+        self.sock = sock
+        self.sock.setblocking(False)
+        self.channel_info = f"struct can_frame over fd {sock.fileno()} ({channel})"
+        super().__init__(channel=channel, **kwargs)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        try:
+            self.sock.send(pack(msg))
+        except BlockingIOError:
+            if not select.select([], [self.sock], [], timeout or 0.0)[1]:
+                raise can.CanOperationError("send buffer full") from None
+            self.sock.send(pack(msg))
+        except OSError as e:
+            raise can.CanOperationError(f"the wire is gone: {e}") from None
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        try:
+            data = self.sock.recv(CAN_FRAME.size)
+        except BlockingIOError:
+            if timeout == 0.0 or not select.select([self.sock], [], [], timeout)[0]:
+                return None, False
+            try:
+                data = self.sock.recv(CAN_FRAME.size)
+            except BlockingIOError:
+                return None, False
+        except OSError:
+            return None, False
+        if not data:  # the other end closed
+            return None, False
+        return unpack(data, time.time()), False
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.sock.close()
+
+
+def pair() -> tuple[socket.socket, socket.socket]:
+    """Two connected ends, one frame per packet, order kept."""
+    return socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+
