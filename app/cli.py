@@ -12,14 +12,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from app import config, transforms
+from app import transforms
+from app.usage import DEFAULT_WEIGHTS, UsageError, load_config, open_detector
 
-DEFAULT_WEIGHTS = __import__("pathlib").Path(__file__).resolve().parents[1] / "models" / "weights" / "detector.pt"
-
-
-class UsageError(Exception):
-    """Bad input from the command line: one line on stderr, exit code 2."""
-
+__all__ = ["DEFAULT_WEIGHTS", "UsageError", "build_parser", "main", "open_detector"]
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, no usage dump
@@ -36,18 +32,11 @@ def _finite(text: str) -> float:
     return v
 
 
-def _load_config(path: str | None) -> config.CellConfig:
-    try:
-        return config.load(path)
-    except config.ConfigError as e:
-        raise UsageError(str(e)) from None
-
-
 def _model(args: argparse.Namespace):
     from app.kinematics.model import ArmModel
 
     try:
-        return ArmModel.from_config(_load_config(args.config))
+        return ArmModel.from_config(load_config(args.config))
     except ValueError as e:
         raise UsageError(str(e)) from None
 
@@ -96,7 +85,7 @@ def cmd_kin(args: argparse.Namespace) -> int:
         else:
             sys.stdout.write(text)
         return 0
-    cfg = _load_config(args.config)
+    cfg = load_config(args.config)
     targets = traversal.default_targets(cfg)
     rep = traversal.traverse(model, [p for _, p in targets])
     if args.json:
@@ -185,20 +174,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):
         raise UsageError(f"app sim dataset: {out} exists and is not empty; choose a new folder")
-    summary = dataset.write(out, args.n, args.seed, _load_config(args.config), args.disordered)
+    summary = dataset.write(out, args.n, args.seed, load_config(args.config), args.disordered)
     print(json.dumps({"out": str(out), **summary}))
     return 0
-
-
-def open_detector(weights: str | None):
-    from app.perception.detector import Detector
-    from models.weights import WeightsError
-
-    path = weights or str(DEFAULT_WEIGHTS)
-    try:
-        return Detector.open(path)
-    except (WeightsError, OSError, ValueError) as e:
-        raise UsageError(f"detector: {str(e).splitlines()[0]}") from None
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -209,7 +187,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from app.sim import cell as sim_cell
     from calib.check import verify
 
-    cfg = _load_config(args.config)
+    cfg = load_config(args.config)
     if args.cuttings < 1:
         raise UsageError("app run: --cuttings must be at least 1")
     verdict = verify()

@@ -200,8 +200,61 @@ def _arm(r: Reader) -> ArmConfig:
     )
 
 
+# Keys the cell reads that the shipped file leaves out (commented there): the rest of the schema is the
+# shipped file itself, so a key it does not name, a typo among them, is refused rather than ignored.
+OPTIONAL_KEYS = {
+    "bus.drives": ("eds",),
+    "camera": ("calibration", "handeye", "registration"),
+    "service": ("weights", "socket_group"),
+    "motion": ("lift", "approach", "retract", "close_s", "open_s", "push_s", "retries"),
+}
+
+
+def _schema(table: dict[str, Any], prefix: str = "") -> dict[str, set[str]]:
+    out: dict[str, set[str]] = {prefix: set()}
+    for k, v in table.items():
+        out[prefix].add(k)
+        if isinstance(v, dict):
+            out.update(_schema(v, f"{prefix}.{k}" if prefix else k))
+    return out
+
+
+_KNOWN: dict[str, set[str]] | None = None
+
+
+def known_keys() -> dict[str, set[str]]:
+    """Per table (dotted, "" for the top level), the keys a cell configuration may have."""
+    global _KNOWN
+    if _KNOWN is None:
+        known = _schema(tomllib.loads(DEFAULT_PATH.read_text(encoding="utf-8")))
+        for t, keys in OPTIONAL_KEYS.items():
+            known.setdefault(t, set()).update(keys)
+            known[""].add(t.split(".")[0])
+        _KNOWN = known
+    return _KNOWN
+
+
+def check_keys(table: dict[str, Any], path: Path | str, prefix: str = "") -> None:
+    """ConfigError for the first key no part of the cell reads, naming the nearest known one."""
+    import difflib
+
+    known = known_keys().get(prefix)
+    if known is None:
+        return
+    for k, v in table.items():
+        key = f"{prefix}.{k}" if prefix else k
+        if k not in known:
+            near = difflib.get_close_matches(k, sorted(known), n=1, cutoff=0.5)
+            hint = f"; did you mean '{(prefix + '.') if prefix else ''}{near[0]}'?" if near else ""
+            where = f"[{prefix}]" if prefix else "the top level"
+            raise ConfigError(path, key, f"a key the cell reads (no part of it reads this one in {where}{hint})")
+        if isinstance(v, dict):
+            check_keys(v, path, key)
+
+
 def parse(table: dict[str, Any], path: Path | str = "<memory>") -> CellConfig:
     """Validate a parsed TOML table into a CellConfig."""
+    check_keys(table, path)
     r = Reader(path, table)
     tool = r.section("tool")
     layout = r.section("layout")

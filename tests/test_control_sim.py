@@ -13,7 +13,6 @@ import canopen
 import numpy as np
 import pytest
 
-from app.bench import faults
 from app.control import cia402
 from app.control.cia402 import State
 from app.control.clock import MonotonicClock
@@ -24,6 +23,7 @@ from app.control.supervisor import FaultKind
 from app.control.valves import CanIoValves, ValveOutputs
 from app.kinematics.model import ArmModel
 from app.planning import moves, planner
+from app.sim import faults
 from app.sim.drives import SimulatedDrives, control_on_sim, drive_od
 
 
@@ -193,8 +193,9 @@ def test_the_io_node_lost_is_a_fault(rig):
 
 
 def _tolerant(settings: ControlSettings, **bus) -> ControlSettings:
-    """Real-time runs on a shared machine: deadlines and heartbeats that a busy neighbour cannot trip."""
-    return dataclasses.replace(settings, max_missed_deadlines=10**6,
+    """Real-time runs on a shared machine: deadlines, heartbeats and feedback that a busy neighbour cannot trip,
+    and SCHED_FIFO for the loop and the drives where the OS allows it (elsewhere a warning, normal priority)."""
+    return dataclasses.replace(settings, max_missed_deadlines=10**6, feedback_timeout=250, realtime_priority=50,
                                bus=dataclasses.replace(settings.bus, heartbeat_timeout=1.0, **bus))
 
 

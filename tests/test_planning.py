@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 
 from app import layout
-from app.cell.cycle import Cycle, CycleConfig, rest_to_rest_time
+from app.cell.cycle import Cycle, CycleConfig
 from app.cli import main
 from app.kinematics import ik
 from app.kinematics.fk import fk
 from app.planning import moves, planner, poly353, pso, topp
+from app.planning.planner import rest_to_rest_time
 from app.planning.poly353 import Limits
 
 TOL = 1e-9

@@ -21,8 +21,8 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     p.add_argument("--weights", default=None)
     p.add_argument("--threaded", action="store_true", help="the service's threads in real time, not lockstep")
     args = p.parse_args(argv)
-    from app.cli import open_detector
     from app.sim import cell
+    from app.usage import open_detector
 
     cfg = config.load(config_path)
     det = open_detector(args.weights)

@@ -12,6 +12,7 @@ second ahead against the truth then, while the petiole is in view), frame_ms (me
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import statistics
@@ -21,8 +22,7 @@ from collections import defaultdict
 import numpy as np
 
 from app import calibration, config
-from app.perception.localize import Localizer, LocalizerConfig
-from app.perception.tracker import Tracker, TrackerConfig
+from app.perception import pipeline
 from app.sim import render, truth
 from app.sim.world import World, WorldConfig
 
@@ -39,7 +39,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     p.add_argument("--weights", default=None)
     p.add_argument("--seed", type=int, default=1)
     args = p.parse_args(argv)
-    from app.cli import open_detector
+    from app.usage import open_detector
 
     cfg = config.load(config_path)
     speed = cfg.belt.speed if args.belt_speed is None else args.belt_speed
@@ -55,8 +55,8 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     warm = 0.0
     # The twin's true camera draws; the localiser computes with the calibrated files.
     rend = render.Renderer(truth.CAMERA, truth.T_BASE_CAMERA, cfg.belt.height, seed=args.seed)
-    loc = Localizer(cam, T, LocalizerConfig(cfg.belt.height))
-    tracker = Tracker(TrackerConfig(belt_speed_prior=speed))
+    loc = pipeline.localizer(cfg, cam, T)
+    tracker = pipeline.tracker(dataclasses.replace(cfg, belt=dataclasses.replace(cfg.belt, speed=speed)))
     rng = np.random.default_rng(args.seed + 1)
     errs, yaw_errs, chain_ms, pred_err = [], [], [], []
     seen = defaultdict(int)

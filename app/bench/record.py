@@ -23,8 +23,7 @@ import cv2
 import numpy as np
 
 from app import calibration, config
-from app.perception.localize import Localizer, LocalizerConfig
-from app.perception.tracker import Tracker, TrackerConfig
+from app.perception import pipeline
 from app.record.recorder import Recorder, RecordingSettings
 from app.record.sink import NullSink
 from app.sim import render
@@ -42,7 +41,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
                    help="CPU threads of the detector (default: service.detector_threads, as the service runs it)")
     p.add_argument("--seed", type=int, default=1)
     args = p.parse_args(argv)
-    from app.cli import open_detector
+    from app.usage import open_detector
 
     cfg = config.load(config_path)
     threads = args.detector_threads
@@ -66,13 +65,14 @@ def main(argv: list[str], config_path: str | None = None) -> int:
         t = k / args.rate
         world.advance(t)
         frames.append(rend.render(world.truth(), rng, stamp=t, seq=k, belt_offset=world.wc.belt_speed * t)[0])
-    loc = Localizer(cam, T, LocalizerConfig(cfg.belt.height))
-    tracker = Tracker(TrackerConfig(belt_speed_prior=cfg.belt.speed))
+    localizer = pipeline.localizer(cfg, cam, T)
+    tracker = pipeline.tracker(cfg)
     times: dict[bool, list[float]] = {False: [], True: []}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.mcap"
         rec = Recorder(path, camera=cam, T_base_camera=T, settings=RecordingSettings(colour=args.colour))
         null = NullSink()
+        pipes = {rec: pipeline.Pipeline(det, localizer, rec), null: pipeline.Pipeline(det, localizer, null)}
         period = 1.0 / args.rate
         samples, q = int(round(period / 0.004)), np.zeros(6)
         next_t = time.monotonic()
@@ -82,12 +82,8 @@ def main(argv: list[str], config_path: str | None = None) -> int:
             next_t += period
             t0 = time.perf_counter()
             sink.frame(frame)
-            dets = det.detect(frame.rgb)
-            obs = loc.observe(dets, frame.depth, frame.stamp)
-            tracks = tracker.update(obs, frame.stamp)
-            sink.detections(frame.stamp, frame.seq, dets)
-            sink.observations(frame.stamp, obs)
-            sink.tracks(frame.stamp, tracks)
+            got = pipes[sink].process(frame)  # as the perception thread does
+            sink.tracks(frame.stamp, tracker.update(got.observations, frame.stamp))
             times[recording].append((time.perf_counter() - t0) * 1e3)
             # The control thread's samples of the same interval (250 Hz), for the recorder to write too.
             for j in range(samples):

@@ -31,16 +31,42 @@ from app.config import CellConfig, ConfigError
 from app.kinematics import ik
 from app.kinematics.fk import fk
 from app.kinematics.model import ArmModel
+from app.names import Named
 from app.perception.tracker import TrackState
 from app.planning import planner, topp
 from app.planning.collision import CellGeometry, Collision
+from app.planning.errors import PlanningError, Refused
+from app.planning.planner import CellPlanner
 from app.planning.trajectory import JointTrajectory
 from app.record.sink import NullSink, Sink
 
 log = logging.getLogger("cell")
 
-IDLE, HOMING, RUNNING, PAUSED, STOPPING, FAULT = "idle", "homing", "running", "paused", "stopping", "fault"
-PLANNERS = ("topp", "ruckig", "pso")  # what motion.planner may name; the others stand by where it touches
+class CellState(Named):
+    IDLE = "idle"
+    HOMING = "homing"
+    RUNNING = "running"
+    PAUSED = "paused"
+    STOPPING = "stopping"
+    FAULT = "fault"
+
+
+class Phase(Named):
+    """Where the cycle is with the current cutting."""
+
+    NONE = "none"
+    HOMING = "homing"
+    WAIT = "wait"  # for a target
+    APPROACH = "approach"
+    CLOSING = "closing"
+    TRANSFER = "transfer"
+    PUSHING = "pushing"
+    OPENING = "opening"
+    RELEASED = "released"
+
+
+IDLE, HOMING, RUNNING, PAUSED, STOPPING, FAULT = (CellState.IDLE, CellState.HOMING, CellState.RUNNING,
+                                                  CellState.PAUSED, CellState.STOPPING, CellState.FAULT)
 # Via points at these multiples of the configured heights, in turn, where the lower ones' path would touch
 # the cell: a higher detour with the time-optimal planner is shorter than the other planner's path.
 CLEARANCES = (1.0, 2.0, 3.0)
@@ -91,7 +117,7 @@ class CycleConfig:
     close_s: float = 0.10  # pneumatic actuation times
     open_s: float = 0.08
     push_s: float = 0.15
-    method: str = "topp"
+    method: CellPlanner = CellPlanner.TOPP
     max_sigma: float = 0.002  # m: a target whose predicted position is less certain is refused
     max_yaw_sigma: float = math.radians(3)  # the jaws tolerate a turn of 20°; the yaw must be far surer
     yaw_replan: float = math.radians(5)  # a precomputed plan whose target's yaw has since moved this far is redone
@@ -101,14 +127,22 @@ class CycleConfig:
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> CycleConfig:
-        """The [motion] table of the cell configuration; the defaults where it has none."""
+        """The [motion] table of the cell configuration (the planner, the via points' heights, the valves'
+        actuation times, retries); the defaults where it has none."""
         if "motion" not in cfg.tables:
             return cls()
         r = cfg.section("motion")
         method = r.string("planner") if r.has("planner") else cls.method
-        if method not in PLANNERS:
-            raise ConfigError(cfg.path, "motion.planner", f"one of {', '.join(PLANNERS)}", method)
-        return cls(method=method)
+        if method not in planner.CELL_PLANNERS:
+            raise ConfigError(cfg.path, "motion.planner", f"one of {', '.join(planner.CELL_PLANNERS)}", method)
+        method = CellPlanner(method)
+        kw: dict = {"method": method}
+        for key in ("lift", "approach", "retract", "close_s", "open_s", "push_s"):
+            if r.has(key):
+                kw[key] = r.number(key, positive=True)
+        if r.has("retries"):
+            kw["retries"] = r.integer("retries", minimum=0)
+        return cls(**kw)
 
 
 @dataclass(frozen=True)
@@ -146,16 +180,6 @@ class CuttingRecord:
     lower_bound_s: float = math.nan
 
 
-def rest_to_rest_time(a: np.ndarray, b: np.ndarray, vmax: np.ndarray, amax: np.ndarray) -> float:
-    """Time-optimal rest-to-rest time between joint vectors under velocity and acceleration limits: per
-    joint a trapezoid (or a triangle when the move is short), the slowest joint sets it. A true lower bound
-    for any trajectory between the two."""
-    d = np.abs(np.asarray(b) - np.asarray(a))
-    tri = d < vmax**2 / amax
-    t = np.where(tri, 2 * np.sqrt(d / amax), d / vmax + vmax / amax)
-    return float(t.max())
-
-
 class Cycle:
     def __init__(self, cfg: CellConfig, model: ArmModel, arm: Arm, tracks: Tracks, book: TrayBook,
                  cc: CycleConfig | None = None, sink: Sink | None = None,
@@ -166,7 +190,7 @@ class Cycle:
         self.sink = sink or NullSink()
         self._now = 0.0
         self._state = IDLE
-        self.phase = "none"
+        self.phase = Phase.NONE
         self.records: list[CuttingRecord] = []
         self._cells = layout.tray_cells(cfg)
         self._alpha = self._inclinations()
@@ -200,12 +224,12 @@ class Cycle:
         if self.state == IDLE:
             try:
                 home = self._plan_to(self.arm.joints(), self.model.home)
-            except (Collision, ValueError) as e:
+            except PlanningError as e:
                 self._state = FAULT
                 self.sink.state(now, FAULT, f"no clear way home: {e}")
                 log.error("fault: no clear way home: %s", e)
                 return
-            self.state, self.phase = HOMING, "homing"
+            self.state, self.phase = HOMING, Phase.HOMING
             self._go(home, now)
             self.arm.set_valve("belt", True)
             log.info("start: homing")
@@ -227,7 +251,7 @@ class Cycle:
 
     def reset(self) -> None:
         if self.state == FAULT and self.arm.fault() is None:
-            self.state, self.phase, self._next = IDLE, "none", None
+            self.state, self.phase, self._next = IDLE, Phase.NONE, None
             log.info("reset")
 
     def tray_replaced(self) -> None:
@@ -262,26 +286,9 @@ class Cycle:
     # Planning.
     def _plan(self, waypoints: np.ndarray, fallback: bool = True) -> tuple[JointTrajectory, float]:
         """A trajectory through the waypoints that is clear of the cell (Collision where none is found); with
-        `fallback`, the other planner where the configured one's path would touch."""
-        methods = [self.cc.method] + [m for m in PLANNERS if m != self.cc.method and fallback]
-        total, err = 0.0, None
-        for m in methods:
-            try:
-                p = planner.plan(self.model, waypoints, m)
-            except ValueError as e:
-                # The 3-5-3 overshoots a joint's range here (ruckig keeps positions inside by construction),
-                # or a path stalls for the path timing: the next method may still get there.
-                log.info("%s: %s", m, e)
-                err = err or e
-                continue
-            total += p.compute_s
-            try:
-                self.geometry.check(p.trajectory)
-                return p.trajectory, total
-            except Collision as e:
-                log.info("%s: %s", m, e)
-                err = e
-        raise err or ValueError("no planner reached the waypoints")
+        `fallback`, the other planners where the configured one's path would touch."""
+        methods = [self.cc.method] + [m for m in planner.CELL_PLANNERS if m != self.cc.method and fallback]
+        return planner.plan_clear(self.model, waypoints, methods, self.geometry.check)
 
     def _plan_to(self, a: np.ndarray, b: np.ndarray) -> JointTrajectory:
         w = np.array([a, a + (b - a) / 3, a + 2 * (b - a) / 3, b])
@@ -320,12 +327,12 @@ class Cycle:
                 continue
             try:
                 return self._intercept(t, q_from, t_leave, now)
-            except ValueError as e:  # out of the zone, uncertain, out of reach or limits, no clear way
+            except PlanningError as e:  # out of the zone, uncertain, out of reach or limits, no clear way
                 log.debug("track %d refused: %s", t.ident, e)
         return None
 
     def _intercept(self, t: TrackState, q_from: np.ndarray, t_leave: float, now: float) -> Choice:
-        """The approach that meets track t where it will be when the gripper arrives (ValueError where that
+        """The approach that meets track t where it will be when the gripper arrives (Refused where that
         lies outside the pick zone or is not certain enough)."""
         bx, by = self.cfg.belt.pick_x, self.cfg.belt.pick_y
         c = self.cc
@@ -334,9 +341,9 @@ class Cycle:
         for _ in range(c.intercept_iterations):
             pred = self.tracker.predict(t.ident, arrive)
             if pred.position_sigma > c.max_sigma:
-                raise ValueError(f"uncertain: {1000 * pred.position_sigma:.1f} mm at +{arrive - now:.2f} s")
+                raise Refused(f"uncertain: {1000 * pred.position_sigma:.1f} mm at +{arrive - now:.2f} s")
             if not (bx[0] <= pred.xy[0] <= bx[1] and by[0] <= pred.xy[1] <= by[1]):
-                raise ValueError("outside the pick zone")
+                raise Refused("outside the pick zone")
             xyz = np.array([pred.xy[0], pred.xy[1], pred.z])
             grasp = layout.grasp_pose(pred.yaw, xyz)
             traj, ps = self._approach(q_from, grasp)
@@ -387,45 +394,45 @@ class Cycle:
             self._state = FAULT
             self.sink.state(now, FAULT, cause)
             log.error("fault: %s", cause)
-            if self._cur_cell is not None and self.phase in ("approach", "closing", "transfer"):
+            if self._cur_cell is not None and self.phase in (Phase.APPROACH, Phase.CLOSING, Phase.TRANSFER):
                 # Nothing went into the tray yet: the cut end enters the medium only with the push.
                 self.book.release(self._cur_cell)
             return
         if self.state in (IDLE, FAULT) or self.arm.busy():
             return
-        if self.phase == "homing":  # homed; a stop while homing ends here too, not in a phase it never leaves
+        if self.phase == Phase.HOMING:  # homed; a stop while homing ends here too, not in a phase it never leaves
             if self.state == HOMING:
                 self.state = RUNNING
                 log.info("running")
-            self.phase = "wait"
-        if self.phase in ("wait", "released"):
+            self.phase = Phase.WAIT
+        if self.phase in (Phase.WAIT, Phase.RELEASED):
             if self.state == PAUSED:  # a pause takes effect between cuttings: the current one is finished
                 return
             if self.state == STOPPING:
-                self.state, self.phase = IDLE, "none"
+                self.state, self.phase = IDLE, Phase.NONE
                 self.arm.set_valve("belt", False)
                 log.info("stopped")
                 return
             self._start_cutting(now)
-        elif self.phase == "approach":
+        elif self.phase == Phase.APPROACH:
             self.arm.set_valve("gripper", True)
-            self.phase, self._deadline = "closing", now + self.cc.close_s
-        elif self.phase == "closing" and now >= self._deadline:
+            self.phase, self._deadline = Phase.CLOSING, now + self.cc.close_s
+        elif self.phase == Phase.CLOSING and now >= self._deadline:
             self._grasped(now)
-        elif self.phase == "transfer":
+        elif self.phase == Phase.TRANSFER:
             if self.arm.gripper_closed_empty():  # the jaws closed on nothing: the cutting fell on the way
                 self._cur.outcome = "dropped"
                 self.arm.set_valve("gripper", False)
                 self.book.release(self._cur.cell)
                 self._record(now)
-                self.phase = "released"
+                self.phase = Phase.RELEASED
                 return
             self.arm.set_valve("push", True)
-            self.phase, self._deadline = "pushing", now + self.cc.push_s
-        elif self.phase == "pushing" and now >= self._deadline:
+            self.phase, self._deadline = Phase.PUSHING, now + self.cc.push_s
+        elif self.phase == Phase.PUSHING and now >= self._deadline:
             self.arm.set_valve("gripper", False)
-            self.phase, self._deadline = "opening", now + self.cc.open_s
-        elif self.phase == "opening" and now >= self._deadline:
+            self.phase, self._deadline = Phase.OPENING, now + self.cc.open_s
+        elif self.phase == Phase.OPENING and now >= self._deadline:
             self.arm.set_valve("push", False)
             self._finish(now)
 
@@ -438,7 +445,7 @@ class Cycle:
         if nxt is not None:
             lead = nxt.t_leave - now
             if lead > 0.5 * self.model_period:  # planned to leave a little later: the cutting is not there yet
-                self.phase, self.waiting = "wait", ""
+                self.phase, self.waiting = Phase.WAIT, ""
                 return
             if lead < -0.5 * self.model_period:
                 nxt = None  # planned for an earlier start: the cutting has moved on from where that plan goes
@@ -457,7 +464,7 @@ class Cycle:
                 self._next_fresh = True
                 # Tracks change only with frames: look again a little later, not every control period.
                 self._retry_at = now + 0.1
-            self.phase = "wait"
+            self.phase = Phase.WAIT
             self.waiting = "" if self._next is not None else "no target"
             return
         self.waiting = ""
@@ -479,7 +486,7 @@ class Cycle:
         self._ranked = ((cell, alpha, nxt.stem_length),
                         self._rank(nxt.traj.sample(nxt.traj.duration)[0], cell, nxt.stem_length, alpha))
         self._cur.rank_s = time.perf_counter() - t0
-        self.phase = "approach"
+        self.phase = Phase.APPROACH
         self.sink.target(now, {"track": t.ident, "cell": cell, "xyz": nxt.xyz.tolist(), "yaw": float(t.yaw),
                                "arrive_s": now + nxt.traj.duration, "stem_length": nxt.stem_length,
                                # what the choice was made from, for a replay to ask it again
@@ -503,7 +510,7 @@ class Cycle:
                 self._taken.discard(rec.track)
                 rec.retry = True
             self._record(now)
-            self.phase = "released"
+            self.phase = Phase.RELEASED
             return
         # The cutting is off the belt: one laid where it lay (a belt standing still) is another cutting.
         self.tracker.retire(rec.track)
@@ -518,12 +525,12 @@ class Cycle:
         traj, ps, rec.inclination, rec.turn = found
         rec.plan_s.append(ps)
         q_i = traj.sample(traj.duration)[0]
-        rec.lower_bound_s = (rest_to_rest_time(self._cur_lb_from, q, self.model.max_velocity,
+        rec.lower_bound_s = (planner.rest_to_rest_time(self._cur_lb_from, q, self.model.max_velocity,
                                                self.model.max_acceleration)
-                             + rest_to_rest_time(q, q_i, self.model.max_velocity, self.model.max_acceleration)
+                             + planner.rest_to_rest_time(q, q_i, self.model.max_velocity, self.model.max_acceleration)
                              + c.close_s + c.push_s + c.open_s)
         self._go(traj, now)
-        self.phase = "transfer"
+        self.phase = Phase.TRANSFER
         # While the cutting travels: the next target, planned from the insertion pose onwards.
         # It leaves when the release is done: the push and the opening end on control periods, so a few periods
         # of slack make sure the plan waits for the arm, never the arm for a plan already stale.
@@ -553,7 +560,7 @@ class Cycle:
                 try:
                     rough = topp.rough(self.model, self._transfer_waypoints(q, cell, stem_length, alpha,
                                                                             float(turn), clear))
-                except ValueError:  # out of reach or limits, or a path that stalls
+                except PlanningError:  # out of reach or limits, or a path that stalls
                     continue
                 timed.append((rough.duration, float(turn), clear, rough))
         out = []
@@ -586,7 +593,7 @@ class Cycle:
                     w = self._transfer_waypoints(q, cell, stem_length, alpha, turn, clear)
                     traj, ps = self._plan(w, fallback=fallback)
                     return traj, ps, alpha, turn
-                except ValueError as e:  # a Collision, IK out of reach or limits, or no planner reaching it
+                except PlanningError as e:  # a Collision, IK out of reach or limits, or no planner reaching it
                     log.info("transfer to cell %d at %.0f°, turned %.0f°: %s", cell, math.degrees(alpha),
                              math.degrees(turn), e)
         return None
@@ -598,7 +605,7 @@ class Cycle:
         rec.insert_tool_xyz = fk(self.model, self.arm.joints())[:3, 3].tolist()
         rec.t_end = now
         self._record(now)
-        self.phase = "released"
+        self.phase = Phase.RELEASED
 
     def _record(self, now: float) -> None:
         rec = self._cur

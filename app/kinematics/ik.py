@@ -32,6 +32,7 @@ from typing import NamedTuple
 import numpy as np
 
 from app.kinematics.model import ArmModel
+from app.planning.errors import OutOfLimits, Unreachable  # the planning family, re-exported: ik.Unreachable
 
 
 def _load_kernel():
@@ -54,14 +55,6 @@ PI = math.pi
 TWO_PI = 2.0 * math.pi
 _LIMIT_TOL = 1e-9
 _SING = 1e-9  # below this |sin θ5| or wrist-centre radius (m) a singularity's choice applies
-
-
-class Unreachable(ValueError):
-    """The pose is outside the arm's workspace (no branch exists at all)."""
-
-
-class OutOfLimits(ValueError):
-    """The pose is reachable, but every branch leaves a joint range."""
 
 
 class IKSolution(NamedTuple):

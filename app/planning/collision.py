@@ -23,15 +23,8 @@ from app import layout
 from app.config import CellConfig
 from app.kinematics import urdf
 from app.kinematics.model import ArmModel
+from app.planning.errors import Collision  # the planning family's, re-exported: collision.Collision
 from app.planning.trajectory import JointTrajectory
-
-
-class Collision(ValueError):
-    """A motion would bring two bodies of the cell into contact."""
-
-    def __init__(self, a: str, b: str, t: float, q: np.ndarray) -> None:
-        self.pair, self.t, self.q = (a, b), t, q
-        super().__init__(f"{a} would touch {b} at t = {t:.3f} s (q = {np.round(q, 3).tolist()})")
 
 
 @dataclass(frozen=True)

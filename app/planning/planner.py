@@ -2,18 +2,34 @@
 
 from __future__ import annotations
 
+import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from app.kinematics.fk import tool_velocity_batch
 from app.kinematics.model import ArmModel
+from app.names import Named
 from app.planning import poly353, pso, ruckig_backend, topp
+from app.planning.errors import Collision, NoPath, PlanningError
 from app.planning.poly353 import Limits
 from app.planning.trajectory import JointTrajectory
 
 METHODS = ("pso", "pso-printed", "pso-basic", "optimum", "ruckig", "topp", "conventional")
+
+
+class CellPlanner(Named):
+    """What motion.planner may name; the others stand by where its path would touch."""
+
+    TOPP = "topp"
+    RUCKIG = "ruckig"
+    PSO = "pso"
+
+
+CELL_PLANNERS = tuple(CellPlanner)
+log = logging.getLogger("planning")
 _SCHEDULE = {"pso": "improved", "pso-printed": "printed", "pso-basic": "basic"}
 
 
@@ -80,7 +96,7 @@ def plan(model: ArmModel, waypoints: np.ndarray, method: str = "pso", limits: Li
     return Plan(method, traj, time.perf_counter() - t0, history)
 
 
-class OutOfRange(ValueError):
+class OutOfRange(NoPath):
     """Between its points the trajectory would take a joint past its range."""
 
 
@@ -113,3 +129,37 @@ def check(model: ArmModel, traj: JointTrajectory, waypoints: np.ndarray, limits:
         via_error_rad=float(max(np.abs(via_q - waypoints[1:3]).max(), np.abs(ends[0] - waypoints[[0, 3]]).max())),
         end_speed=float(np.abs(ends[1]).max()),
     )
+
+
+def plan_clear(model: ArmModel, waypoints: np.ndarray, methods: list[str],
+               check: Callable[[JointTrajectory], None]) -> tuple[JointTrajectory, float]:
+    """The first of `methods` whose trajectory through the waypoints passes `check` (which raises Collision):
+    (trajectory, compute s of every try); the last PlanningError where none does."""
+    total, err = 0.0, None
+    for m in methods:
+        try:
+            p = plan(model, waypoints, m)
+        except PlanningError as e:
+            # The 3-5-3 overshoots a joint's range here (ruckig keeps positions inside by construction),
+            # or a path stalls for the path timing: the next method may still get there.
+            log.info("%s: %s", m, e)
+            err = err or e
+            continue
+        total += p.compute_s
+        try:
+            check(p.trajectory)
+            return p.trajectory, total
+        except Collision as e:
+            log.info("%s: %s", m, e)
+            err = e
+    raise err or NoPath("no planner reached the waypoints")
+
+
+def rest_to_rest_time(a: np.ndarray, b: np.ndarray, vmax: np.ndarray, amax: np.ndarray) -> float:
+    """Time-optimal rest-to-rest time between joint vectors under velocity and acceleration limits: per
+    joint a trapezoid (or a triangle when the move is short), the slowest joint sets it. A true lower bound
+    for any trajectory between the two."""
+    d = np.abs(np.asarray(b) - np.asarray(a))
+    tri = d < vmax**2 / amax
+    t = np.where(tri, 2 * np.sqrt(d / amax), d / vmax + vmax / amax)
+    return float(t.max())

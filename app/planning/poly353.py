@@ -28,6 +28,7 @@ import numpy as np
 
 from app.kinematics.fk import tool_velocity_batch
 from app.kinematics.model import ArmModel
+from app.planning.errors import NoPath
 from app.planning.trajectory import JointTrajectory, PolySegment
 
 TCP_SAMPLES = 12  # per segment, for the TCP speed inside the optimisers; the final check is at 1 kHz
@@ -348,4 +349,4 @@ def stretch_for_tcp(model: ArmModel, w: np.ndarray, times: np.ndarray, limits: L
             return times, traj
         # Speeds scale with 1/λ; the margin covers the samples moving when the times stretch.
         times = times * (tcp / limits.tcp_speed) * (1.0 + 1e-9)
-    raise ValueError("could not meet the TCP speed limit")  # pragma: no cover - speeds scale exactly
+    raise NoPath("could not meet the TCP speed limit")  # pragma: no cover - speeds scale exactly

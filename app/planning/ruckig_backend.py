@@ -18,6 +18,7 @@ from ruckig import InputParameter, Result, Ruckig, Trajectory
 from app.kinematics.fk import tool_velocity_batch
 from app.kinematics.model import ArmModel
 from app.planning import poly353
+from app.planning.errors import NoPath
 from app.planning.poly353 import Limits
 from app.planning.trajectory import JointTrajectory
 
@@ -48,7 +49,7 @@ def _leg(start: tuple[np.ndarray, np.ndarray], goal: tuple[np.ndarray, np.ndarra
     traj = Trajectory(6)
     res = otg.calculate(inp, traj)
     if res not in (Result.Working, Result.Finished):
-        raise ValueError(f"ruckig could not plan a leg ({res})")
+        raise NoPath(f"ruckig could not plan a leg ({res})")
     return RuckigSegment(traj, float(traj.duration))
 
 
@@ -76,4 +77,4 @@ def plan(model: ArmModel, waypoints: np.ndarray, limits: Limits | None = None,
         if tcp <= limits.tcp_speed:
             return out
         scale *= limits.tcp_speed / tcp * 0.999
-    raise ValueError("ruckig: could not meet the TCP speed limit")
+    raise NoPath("ruckig: could not meet the TCP speed limit")

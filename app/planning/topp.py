@@ -30,6 +30,7 @@ from scipy.interpolate import CubicSpline
 from app.kinematics.fk import tool_velocity_batch
 from app.kinematics.model import ArmModel
 from app.planning import poly353
+from app.planning.errors import NoPath
 from app.planning.poly353 import Limits
 from app.planning.trajectory import JointTrajectory
 
@@ -50,7 +51,7 @@ class Path:
         if same.size:
             names = ["start"] + [f"via {k}" for k in range(1, len(waypoints) - 1)] + ["goal"]
             i = int(same[0])
-            raise ValueError(f"{names[i + 1]} is the same as {names[i]}: the path has no direction there")
+            raise NoPath(f"{names[i + 1]} is the same as {names[i]}: the path has no direction there")
         chord = np.concatenate([[0.0], np.cumsum(steps)])
         return cls(CubicSpline(chord, waypoints, bc_type="natural", axis=0))
 
@@ -125,7 +126,7 @@ def profile(s: np.ndarray, dq: np.ndarray, ddq: np.ndarray, tcp_gain: np.ndarray
         rhs = [hi[i + 1] + d2 * g[i][j] for j in cols[i]] + [d2 * g[i][j] for j in cols[i]]
         hi[i] = _upper(coef + [-c for c in coef], rhs, float(xmax[i]))
         if hi[i] < 0.0:
-            raise ValueError(f"the path cannot be followed within the limits at s = {s[i]:.4f} of {s[-1]:.4f}")
+            raise NoPath(f"the path cannot be followed within the limits at s = {s[i]:.4f} of {s[-1]:.4f}")
 
     # Forward: the largest u that stays within the limits and inside the next point's set.
     x, u = [0.0] * n, [0.0] * (n - 1)
@@ -137,7 +138,7 @@ def profile(s: np.ndarray, dq: np.ndarray, ddq: np.ndarray, tcp_gain: np.ndarray
     sd = np.sqrt(np.asarray(x))
     pair = sd[:-1] + sd[1:]
     if np.any(pair <= 0.0):
-        raise ValueError("the path stalls: the limits allow no speed along part of it")
+        raise NoPath("the path stalls: the limits allow no speed along part of it")
     t = np.concatenate([[0.0], np.cumsum(2.0 * ds / pair)])
     return Profile(s, sd, np.array(u), t)
 
@@ -206,4 +207,4 @@ def plan(model: ArmModel, waypoints: np.ndarray, limits: Limits | None = None,
         if np.all(over <= 1.0 + 1e-9):
             return traj
         share = np.where(over > 1.0, share * 0.9995 / over, share)
-    raise ValueError("topp: could not keep the limits between grid points")
+    raise NoPath("topp: could not keep the limits between grid points")

@@ -25,8 +25,8 @@ STALE_S = 5.0  # s: a status this old means the control loop is stuck
 
 def recorder(cfg: CellConfig, s: ServiceSettings, weights: str) -> Sink:
     """The service records every start into its recording folder, one MCAP file each."""
-    from app.cli import UsageError
     from app.record.recorder import RecordingError, RecordingSettings, for_cell
+    from app.usage import UsageError
 
     path = s.recording_dir / time.strftime("cell-%Y%m%d-%H%M%S.mcap")
     try:
@@ -70,9 +70,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_config(args: argparse.Namespace) -> int:
     from app.calibration import CalibrationError
-    from app.cli import UsageError
     from app.config import ConfigError
     from app.service import configcheck
+    from app.usage import UsageError
 
     try:
         print(configcheck.check(args.file))
@@ -82,11 +82,11 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 
 def _settings(args: argparse.Namespace):
-    from app.cli import UsageError, _load_config
     from app.config import ConfigError
     from app.service import settings as service_settings
+    from app.usage import UsageError, load_config
 
-    cfg = _load_config(args.config)
+    cfg = load_config(args.config)
     try:
         s = service_settings.from_config(cfg)
     except ConfigError as e:
@@ -136,12 +136,12 @@ def _status_text(s: dict) -> str:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     from app import calibration
-    from app.cli import DEFAULT_WEIGHTS, UsageError, open_detector
     from app.config import ConfigError
     from app.service.ctlsocket import ControlServer, CtlError
     from app.service.hardware import StartError
     from app.service.notify import Notifier
     from app.service.runtime import Service
+    from app.usage import DEFAULT_WEIGHTS, UsageError, open_detector
 
     # Under systemd stdout is the journal: one line per event, no timestamps (journald has them).
     sys.stdout.reconfigure(line_buffering=True)
