@@ -4,6 +4,9 @@ States: idle → homing → running ⇄ paused, stopping → idle, and fault (fr
 Commands: start, pause, resume, stop, reset, tray_replaced. The cell is stepped (`step(now)`) by whoever
 owns time: a thread in the real cell, the simulator's scheduler in the twin, so both run the same code.
 
+The target choice is app.cell.targets, the transfer's ranking and planning app.cell.transfer, both over
+app.cell.motion (IK, clear checks, plans that stay clear); this module is the state machine.
+
 Running, per cutting: approach (from where the last insertion ended, through a retract point and a point
 above the target, down to the grasp pose where the cutting will be when the gripper arrives), close the
 gripper, transfer (through a lift point and a point above the tray cell, down to the insertion pose at the
@@ -20,22 +23,23 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from typing import Protocol
 
 import numpy as np
 
-from app import layout
+from app.cell.motion import Motion
+from app.cell.targets import Choice, Targets
+from app.cell.transfer import Ranked, Transfers
 from app.cell.traybook import TrayBook, TrayFull
 from app.config import CellConfig, ConfigError
-from app.kinematics import ik
 from app.kinematics.fk import fk
 from app.kinematics.model import ArmModel
 from app.names import Named
 from app.perception.tracker import TrackState
-from app.planning import planner, topp
-from app.planning.collision import CellGeometry, Collision
-from app.planning.errors import PlanningError, Refused
+from app.planning import planner
+from app.planning.collision import CellGeometry
+from app.planning.errors import PlanningError
 from app.planning.planner import CellPlanner
 from app.planning.trajectory import JointTrajectory
 from app.record.sink import NullSink, Sink
@@ -67,14 +71,7 @@ class Phase(Named):
 
 IDLE, HOMING, RUNNING, PAUSED, STOPPING, FAULT = (CellState.IDLE, CellState.HOMING, CellState.RUNNING,
                                                   CellState.PAUSED, CellState.STOPPING, CellState.FAULT)
-# Via points at these multiples of the configured heights, in turn, where the lower ones' path would touch
-# the cell: a higher detour with the time-optimal planner is shorter than the other planner's path.
-CLEARANCES = (1.0, 2.0, 3.0)
-# Turns of the insertion about the vertical (layout.insertion_pose): upright, the cutting does not mind how
-# it is turned about its stem (leaning, its lean turns too), and the right turn spares the wrist: on average
-# the transfer is about 0.12 s shorter and the approach after it 0.05 s. Beyond ±90° the wrist would lead.
-TURNS = np.radians(np.arange(-90.0, 91.0, 10.0))
-RANKED = 3  # clear candidates kept; the first is nearly always planned clear from where the jaws closed
+
 
 
 class Arm(Protocol):
@@ -145,19 +142,6 @@ class CycleConfig:
         return cls(**kw)
 
 
-@dataclass(frozen=True)
-class Choice:
-    """A target and the approach to it: leaving q_from at t_leave, the jaws close on the cutting at xyz."""
-
-    track: TrackState
-    traj: JointTrajectory
-    plan_s: float
-    stem_length: float
-    xyz: np.ndarray
-    q_from: np.ndarray
-    t_leave: float
-
-
 @dataclass
 class CuttingRecord:
     track: int
@@ -187,13 +171,14 @@ class Cycle:
         self.cfg, self.model, self.arm, self.tracker, self.book = cfg, model, arm, tracks, book
         self.cc = cc or CycleConfig()
         self.geometry = geometry or CellGeometry(cfg, model)
+        self.motion = Motion(model, self.geometry, self.cc.method)
+        self.targets = Targets(cfg, self.cc, self.motion, tracks)
+        self.transfers = Transfers(cfg, self.cc, self.motion)
         self.sink = sink or NullSink()
         self._now = 0.0
         self._state = IDLE
         self.phase = Phase.NONE
         self.records: list[CuttingRecord] = []
-        self._cells = layout.tray_cells(cfg)
-        self._alpha = self._inclinations()
         self._deadline = 0.0
         self._next: Choice | None = None
         self._cur: CuttingRecord | None = None
@@ -206,7 +191,7 @@ class Cycle:
         self.model_period = 0.004  # the stepping period: a precomputed plan must start within half of it
         self._cur_lb_from: np.ndarray | None = None
         # The transfer's candidates, ranked while the arm goes for the cutting: for (cell, alpha, stem length).
-        self._ranked: tuple[tuple[int, float, float], list[tuple[float, float]]] | None = None
+        self._ranked: Ranked | None = None
         self.waiting = ""
 
     @property
@@ -223,7 +208,7 @@ class Cycle:
     def start(self, now: float) -> None:
         if self.state == IDLE:
             try:
-                home = self._plan_to(self.arm.joints(), self.model.home)
+                home = self.motion.plan_to(self.arm.joints(), self.model.home)
             except PlanningError as e:
                 self._state = FAULT
                 self.sink.state(now, FAULT, f"no clear way home: {e}")
@@ -258,128 +243,16 @@ class Cycle:
         self.book.replace_tray()
         log.info("tray replaced: tray %d", self.book.tray_id)
 
-    def _alphas_from(self, alpha: float) -> list[float]:
-        """alpha, then 5° less at a time, down to 5° inside the accepted range."""
-        lo = self.cfg.insertion.inclination_range[0] + math.radians(5)
-        out = [alpha]
-        while out[-1] - math.radians(5) >= lo - 1e-9:
-            out.append(out[-1] - math.radians(5))
-        return out
-
-    def _inclinations(self) -> list[float]:
-        """Per tray cell, the steepest inclination (the configured one first, then 5° less at a time, not
-        below 5° inside the accepted range) whose insertion and pre-insertion poses are reachable and clear
-        of the tray unturned: over the far cells the forearm would reach down into the tray at 90°. Some
-        turns would let it in upright there, but only by a wrist's detour that costs more time than the
-        lean."""
-        out = []
-        for i, cell in enumerate(self._cells):
-            for alpha in self._alphas_from(self.cfg.insertion.inclination):
-                poses = [layout.insertion_pose(self.cfg, cell, alpha, lift) for lift in (self.cc.approach, 0.0)]
-                if self._clear(poses, self.model.home):
-                    out.append(alpha)
-                    break
-            else:
-                raise ValueError(f"tray cell {i}: no inclination in the accepted range reaches it clear of the tray")
-        return out
-
-    # Planning.
-    def _plan(self, waypoints: np.ndarray, fallback: bool = True) -> tuple[JointTrajectory, float]:
-        """A trajectory through the waypoints that is clear of the cell (Collision where none is found); with
-        `fallback`, the other planners where the configured one's path would touch."""
-        methods = [self.cc.method] + [m for m in planner.CELL_PLANNERS if m != self.cc.method and fallback]
-        return planner.plan_clear(self.model, waypoints, methods, self.geometry.check)
-
-    def _plan_to(self, a: np.ndarray, b: np.ndarray) -> JointTrajectory:
-        w = np.array([a, a + (b - a) / 3, a + 2 * (b - a) / 3, b])
-        return self._plan(w)[0]
-
-    def _q(self, pose: np.ndarray, near: np.ndarray) -> np.ndarray:
-        return ik.ik(self.model, pose, current=near)
-
-    def _clear(self, poses: list[np.ndarray], near: np.ndarray) -> bool:
-        """Each pose reachable (IK from the one before, the first from `near`) and clear of the cell."""
-        q = near
-        try:
-            for pose in poses:
-                q = self._q(pose, q)
-                if self.geometry.contact(q) is not None:
-                    return False
-        except (ik.Unreachable, ik.OutOfLimits):
-            return False
-        return True
-
     def choose(self, now: float, q_from: np.ndarray, t_leave: float) -> Choice | None:
-        """The next target and its approach trajectory, leaving q_from at t_leave: the first confirmed,
-        certain, reachable track whose intercept lies in the pick zone. A function of the tracks, q_from
-        and t_leave only, so a replay asks it again with the recorded ones."""
-        bx = self.cfg.belt.pick_x
-        cands = [t for t in self.tracker.tracks()
-                 if t.confirmed and t.ident not in self._taken and math.isfinite(t.yaw)
-                 and t.yaw_sigma <= self.cc.max_yaw_sigma]
-        # Most downstream first: it leaves the zone first.
-        cands.sort(key=lambda t: -float(t.xy @ np.array([1.0, 0.0])))
-        for t in cands:
-            # Cheap checks before any planning: in the zone and certain enough a typical approach later.
-            guess = self.tracker.predict(t.ident, t_leave + 1.2)
-            if guess.position_sigma > self.cc.max_sigma or not (bx[0] <= guess.xy[0] <= bx[1]):
-                log.debug("track %d not yet: %.1f mm, x %.3f", t.ident, 1000 * guess.position_sigma, guess.xy[0])
-                continue
-            try:
-                return self._intercept(t, q_from, t_leave, now)
-            except PlanningError as e:  # out of the zone, uncertain, out of reach or limits, no clear way
-                log.debug("track %d refused: %s", t.ident, e)
-        return None
+        """The next target and its approach, leaving q_from at t_leave (app.cell.targets), among the tracks
+        not gone for yet."""
+        return self.targets.choose(now, q_from, t_leave, self._taken)
 
-    def _intercept(self, t: TrackState, q_from: np.ndarray, t_leave: float, now: float) -> Choice:
-        """The approach that meets track t where it will be when the gripper arrives (Refused where that
-        lies outside the pick zone or is not certain enough)."""
-        bx, by = self.cfg.belt.pick_x, self.cfg.belt.pick_y
-        c = self.cc
-        arrive = t_leave + 1.5
-        total_plan = 0.0
-        for _ in range(c.intercept_iterations):
-            pred = self.tracker.predict(t.ident, arrive)
-            if pred.position_sigma > c.max_sigma:
-                raise Refused(f"uncertain: {1000 * pred.position_sigma:.1f} mm at +{arrive - now:.2f} s")
-            if not (bx[0] <= pred.xy[0] <= bx[1] and by[0] <= pred.xy[1] <= by[1]):
-                raise Refused("outside the pick zone")
-            xyz = np.array([pred.xy[0], pred.xy[1], pred.z])
-            grasp = layout.grasp_pose(pred.yaw, xyz)
-            traj, ps = self._approach(q_from, grasp)
-            total_plan += ps
-            arrive = t_leave + traj.duration
-        length = t.stem_length if math.isfinite(t.stem_length) else self.cfg.insertion.grip_to_stem_end
-        return Choice(t, traj, total_plan, length, xyz, q_from, t_leave)
-
-    def _approach(self, q_from: np.ndarray, grasp: np.ndarray) -> tuple[JointTrajectory, float]:
-        """From the insertion pose up along the stem (from an empty grasp straight up), over the target and down
-        to the grasp pose; through higher via points where the direct ones would touch the belt (the wrist
-        turns over on the way)."""
-        c, err = self.cc, None
-        pose_from = fk(self.model, q_from)
-        # Up along the stem of the cutting just stuck; straight up from the belt where the jaws closed on nothing.
-        up = pose_from[:3, 1] if pose_from[2, 1] > 0.5 else np.array([0.0, 0.0, 1.0])
-        for clear in CLEARANCES:
-            retract = pose_from.copy()
-            retract[:3, 3] = pose_from[:3, 3] + up * c.retract * clear
-            above = grasp.copy()
-            above[2, 3] += c.lift * clear
-            try:
-                q_r = self._q(retract, q_from)
-                q_above = self._q(above, q_r)
-                q_g = self._q(grasp, q_above)
-                return self._plan(np.array([q_from, q_r, q_above, q_g]), fallback=clear == CLEARANCES[-1])
-            except Collision as e:
-                err = e
-        raise err
-
-    def _still_valid(self, planned, now: float) -> bool:
-        try:
-            cur = self.tracker.predict(planned.ident, now)
-        except KeyError:
-            return False
-        return abs(math.remainder(cur.yaw - planned.yaw, math.tau)) <= self.cc.yaw_replan
+    def transfer(self, q: np.ndarray, cell: int, stem_length: float
+                 ) -> tuple[JointTrajectory, float, float, float] | None:
+        """The fastest clear transfer from q into tray cell `cell` (app.cell.transfer): (trajectory, compute s,
+        inclination, turn), or None; the ranking made while the arm went for this cutting is used when it fits."""
+        return self.transfers.plan(q, cell, stem_length, self._ranked)
 
     def _go(self, traj: JointTrajectory, now: float) -> None:
         if traj.duration > 0:  # already there: nothing to stream
@@ -453,7 +326,7 @@ class Cycle:
                     self._fresh_lead = min(2 * self._fresh_lead, 0.5)
                     log.warning("planning took longer than %.0f ms; allowing %.0f ms", 1e3 * self._fresh_lead / 2,
                                 1e3 * self._fresh_lead)
-            elif not self._still_valid(nxt.track, now):
+            elif not self.targets.still_valid(nxt.track, now):
                 nxt = None  # the track's yaw has moved since it was planned: plan again
         self._next = None
         if nxt is None:
@@ -482,9 +355,9 @@ class Cycle:
         self._go(nxt.traj, now)
         # While the arm goes for it: the turns into its cell, ranked from where the jaws will close.
         t0 = time.perf_counter()
-        alpha = self._alpha[cell]
+        alpha = self.transfers.alpha[cell]
         self._ranked = ((cell, alpha, nxt.stem_length),
-                        self._rank(nxt.traj.sample(nxt.traj.duration)[0], cell, nxt.stem_length, alpha))
+                        self.transfers.rank(nxt.traj.sample(nxt.traj.duration)[0], cell, nxt.stem_length, alpha))
         self._cur.rank_s = time.perf_counter() - t0
         self.phase = Phase.APPROACH
         self.sink.target(now, {"track": t.ident, "cell": cell, "xyz": nxt.xyz.tolist(), "yaw": float(t.yaw),
@@ -537,67 +410,6 @@ class Cycle:
         self._next = self.choose(now, q_i, now + traj.duration + c.push_s + c.open_s + 4 * self.model_period)
         self._next_fresh = False
 
-    def _transfer_waypoints(self, q: np.ndarray, cell: int, stem_length: float, alpha: float, turn: float,
-                            clear: float) -> np.ndarray:
-        """Grasp → lift → above the cell → inserted, the via points `clear` times the configured heights."""
-        c, cell_xyz = self.cc, self._cells[cell]
-        lift_pose = fk(self.model, q)
-        lift_pose[:3, 3] += np.array([0.0, 0.0, c.lift * clear])
-        above = _insertion_pose(self.cfg, cell_xyz, stem_length, alpha, c.approach * clear, turn)
-        ins = _insertion_pose(self.cfg, cell_xyz, stem_length, alpha, 0.0, turn)
-        q_l = self._q(lift_pose, q)
-        q_a = self._q(above, q_l)
-        return np.array([q, q_l, q_a, self._q(ins, q_a)])
-
-    def _rank(self, q: np.ndarray, cell: int, stem_length: float, alpha: float) -> list[tuple[float, float]]:
-        """The first few (turn, clearance) pairs for the transfer from q into the cell at inclination alpha,
-        fastest first, whose path (timed roughly) stays clear of the cell."""
-        cell_xyz, timed = self._cells[cell], []
-        for turn in TURNS:
-            if not self._clear([_insertion_pose(self.cfg, cell_xyz, stem_length, alpha, 0.0, float(turn))], q):
-                continue  # the insertion pose itself touches or is out of reach: no via point helps
-            for clear in CLEARANCES:
-                try:
-                    rough = topp.rough(self.model, self._transfer_waypoints(q, cell, stem_length, alpha,
-                                                                            float(turn), clear))
-                except PlanningError:  # out of reach or limits, or a path that stalls
-                    continue
-                timed.append((rough.duration, float(turn), clear, rough))
-        out = []
-        for _, turn, clear, rough in sorted(timed, key=lambda r: r[0]):
-            try:
-                self.geometry.check(rough)
-            except Collision:
-                continue
-            out.append((turn, clear))
-            if len(out) == RANKED:
-                break
-        return out
-
-    def transfer(self, q: np.ndarray, cell: int, stem_length: float
-                 ) -> tuple[JointTrajectory, float, float, float] | None:
-        """The fastest clear transfer found from q into tray cell `cell`: (trajectory, compute s, inclination,
-        turn), or None. The cell's inclination first, less steep where that touches; at each, the turns as
-        ranked (for the first, while the arm went for the cutting, from where the jaws were to close); where
-        none of them is clear, the unturned one through ever higher via points with every planner."""
-        for alpha in self._alphas_from(self._alpha[cell]):
-            key = (cell, alpha, stem_length)
-            ranked = self._ranked[1] if self._ranked and self._ranked[0] == key else \
-                self._rank(q, cell, stem_length, alpha)
-            tries = [(t, c, False) for t, c in ranked]
-            if self._clear([_insertion_pose(self.cfg, self._cells[cell], stem_length, alpha, 0.0)], q):
-                last = CLEARANCES[-1]
-                tries += [(0.0, c, c == last) for c in CLEARANCES if (0.0, c) not in ranked or c == last]
-            for turn, clear, fallback in tries:
-                try:
-                    w = self._transfer_waypoints(q, cell, stem_length, alpha, turn, clear)
-                    traj, ps = self._plan(w, fallback=fallback)
-                    return traj, ps, alpha, turn
-                except PlanningError as e:  # a Collision, IK out of reach or limits, or no planner reaching it
-                    log.info("transfer to cell %d at %.0f°, turned %.0f°: %s", cell, math.degrees(alpha),
-                             math.degrees(turn), e)
-        return None
-
     def _finish(self, now: float) -> None:
         rec = self._cur
         rec.outcome = "planted"
@@ -615,10 +427,4 @@ class Cycle:
             self.book.finish(rec.cell, True, asdict(rec))
         self._cur, self._cur_cell = None, None
 
-
-def _insertion_pose(cfg: CellConfig, cell_xyz: np.ndarray, stem_length: float, alpha: float,
-                    lift: float, turn: float = 0.0) -> np.ndarray:
-    """The config's insertion pose at inclination alpha with this cutting's own petiole → cut-end length."""
-    c = replace(cfg, insertion=replace(cfg.insertion, grip_to_stem_end=stem_length))
-    return layout.insertion_pose(c, cell_xyz, alpha, lift=lift, turn=turn)
 

@@ -1,0 +1,44 @@
+"""What the cycle plans with: the arm model, the cell's geometry and the configured planner. IK near a
+posture, whether poses are reachable and clear, and plans that stay clear (the other planners where the
+configured one's path would touch)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from app.kinematics import ik
+from app.kinematics.model import ArmModel
+from app.planning import planner
+from app.planning.collision import CellGeometry
+from app.planning.planner import CellPlanner
+from app.planning.trajectory import JointTrajectory
+
+
+class Motion:
+    def __init__(self, model: ArmModel, geometry: CellGeometry, method: CellPlanner) -> None:
+        self.model, self.geometry, self.method = model, geometry, method
+
+    def plan(self, waypoints: np.ndarray, fallback: bool = True) -> tuple[JointTrajectory, float]:
+        """A trajectory through the waypoints that is clear of the cell (Collision where none is found); with
+        `fallback`, the other planners where the configured one's path would touch."""
+        methods = [self.method] + [m for m in planner.CELL_PLANNERS if m != self.method and fallback]
+        return planner.plan_clear(self.model, waypoints, methods, self.geometry.check)
+
+    def plan_to(self, a: np.ndarray, b: np.ndarray) -> JointTrajectory:
+        w = np.array([a, a + (b - a) / 3, a + 2 * (b - a) / 3, b])
+        return self.plan(w)[0]
+
+    def q(self, pose: np.ndarray, near: np.ndarray) -> np.ndarray:
+        return ik.ik(self.model, pose, current=near)
+
+    def clear(self, poses: list[np.ndarray], near: np.ndarray) -> bool:
+        """Each pose reachable (IK from the one before, the first from `near`) and clear of the cell."""
+        q = near
+        try:
+            for pose in poses:
+                q = self.q(pose, q)
+                if self.geometry.contact(q) is not None:
+                    return False
+        except (ik.Unreachable, ik.OutOfLimits):
+            return False
+        return True

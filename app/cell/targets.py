@@ -1,0 +1,119 @@
+"""The cycle's choice of its next target: the most downstream confirmed, certain track it can meet in the pick
+zone, and the approach that meets it there. A function of the tracks, the joints it leaves from and when, so
+a replay asks it again with the recorded ones."""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from app import layout
+from app.cell.motion import Motion
+from app.config import CellConfig
+from app.kinematics.fk import fk
+from app.perception.tracker import TrackState
+from app.planning.collision import Collision
+from app.planning.errors import PlanningError, Refused
+from app.planning.trajectory import JointTrajectory
+
+log = logging.getLogger("cell")
+
+# Via points at these multiples of the configured heights, in turn, where the lower ones' path would touch
+# the cell: a higher detour with the time-optimal planner is shorter than the other planner's path.
+CLEARANCES = (1.0, 2.0, 3.0)
+
+
+@dataclass(frozen=True)
+class Choice:
+    """A target and the approach to it: leaving q_from at t_leave, the jaws close on the cutting at xyz."""
+
+    track: TrackState
+    traj: JointTrajectory
+    plan_s: float
+    stem_length: float
+    xyz: np.ndarray
+    q_from: np.ndarray
+    t_leave: float
+
+
+class Targets:
+    """cc: the CycleConfig (max_sigma, max_yaw_sigma, yaw_replan, intercept_iterations, lift, retract)."""
+
+    def __init__(self, cfg: CellConfig, cc, motion: Motion, tracks) -> None:
+        self.cfg, self.cc, self.motion, self.tracks = cfg, cc, motion, tracks
+        self.model = motion.model
+
+    def choose(self, now: float, q_from: np.ndarray, t_leave: float, taken: set[int]) -> Choice | None:
+        """The next target and its approach trajectory, leaving q_from at t_leave: the first confirmed,
+        certain, reachable track whose intercept lies in the pick zone. A function of the tracks, q_from
+        and t_leave only, so a replay asks it again with the recorded ones."""
+        bx = self.cfg.belt.pick_x
+        cands = [t for t in self.tracks.tracks()
+                 if t.confirmed and t.ident not in taken and math.isfinite(t.yaw)
+                 and t.yaw_sigma <= self.cc.max_yaw_sigma]
+        # Most downstream first: it leaves the zone first.
+        cands.sort(key=lambda t: -float(t.xy @ np.array([1.0, 0.0])))
+        for t in cands:
+            # Cheap checks before any planning: in the zone and certain enough a typical approach later.
+            guess = self.tracks.predict(t.ident, t_leave + 1.2)
+            if guess.position_sigma > self.cc.max_sigma or not (bx[0] <= guess.xy[0] <= bx[1]):
+                log.debug("track %d not yet: %.1f mm, x %.3f", t.ident, 1000 * guess.position_sigma, guess.xy[0])
+                continue
+            try:
+                return self.intercept(t, q_from, t_leave, now)
+            except PlanningError as e:  # out of the zone, uncertain, out of reach or limits, no clear way
+                log.debug("track %d refused: %s", t.ident, e)
+        return None
+
+    def intercept(self, t: TrackState, q_from: np.ndarray, t_leave: float, now: float) -> Choice:
+        """The approach that meets track t where it will be when the gripper arrives (Refused where that
+        lies outside the pick zone or is not certain enough)."""
+        bx, by = self.cfg.belt.pick_x, self.cfg.belt.pick_y
+        c = self.cc
+        arrive = t_leave + 1.5
+        total_plan = 0.0
+        for _ in range(c.intercept_iterations):
+            pred = self.tracks.predict(t.ident, arrive)
+            if pred.position_sigma > c.max_sigma:
+                raise Refused(f"uncertain: {1000 * pred.position_sigma:.1f} mm at +{arrive - now:.2f} s")
+            if not (bx[0] <= pred.xy[0] <= bx[1] and by[0] <= pred.xy[1] <= by[1]):
+                raise Refused("outside the pick zone")
+            xyz = np.array([pred.xy[0], pred.xy[1], pred.z])
+            grasp = layout.grasp_pose(pred.yaw, xyz)
+            traj, ps = self.approach(q_from, grasp)
+            total_plan += ps
+            arrive = t_leave + traj.duration
+        length = t.stem_length if math.isfinite(t.stem_length) else self.cfg.insertion.grip_to_stem_end
+        return Choice(t, traj, total_plan, length, xyz, q_from, t_leave)
+
+    def approach(self, q_from: np.ndarray, grasp: np.ndarray) -> tuple[JointTrajectory, float]:
+        """From the insertion pose up along the stem (from an empty grasp straight up), over the target and down
+        to the grasp pose; through higher via points where the direct ones would touch the belt (the wrist
+        turns over on the way)."""
+        c, err = self.cc, None
+        pose_from = fk(self.model, q_from)
+        # Up along the stem of the cutting just stuck; straight up from the belt where the jaws closed on nothing.
+        up = pose_from[:3, 1] if pose_from[2, 1] > 0.5 else np.array([0.0, 0.0, 1.0])
+        for clear in CLEARANCES:
+            retract = pose_from.copy()
+            retract[:3, 3] = pose_from[:3, 3] + up * c.retract * clear
+            above = grasp.copy()
+            above[2, 3] += c.lift * clear
+            try:
+                q_r = self.motion.q(retract, q_from)
+                q_above = self.motion.q(above, q_r)
+                q_g = self.motion.q(grasp, q_above)
+                return self.motion.plan(np.array([q_from, q_r, q_above, q_g]), fallback=clear == CLEARANCES[-1])
+            except Collision as e:
+                err = e
+        raise err
+
+    def still_valid(self, planned, now: float) -> bool:
+        try:
+            cur = self.tracks.predict(planned.ident, now)
+        except KeyError:
+            return False
+        return abs(math.remainder(cur.yaw - planned.yaw, math.tau)) <= self.cc.yaw_replan

@@ -1,0 +1,155 @@
+"""The cycle's state machine on its own: a fake arm that plays each trajectory for its duration and a fake
+tracker with cuttings riding the belt, so each rule of the cycle shows in a few steps (the twin's tests run
+the same cycle against the real control stack and perception)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from app.cell.assembly import make_cycle
+from app.cell.cycle import Phase
+from app.cell.traybook import EMPTY, PLANTED, RESERVED, TrayBook
+from app.perception.tracker import TrackState
+from app.sim.cell import shipped_calibration
+
+PERIOD = 0.004
+
+
+class FakeArm:
+    """Plays a trajectory for its duration on the test's clock; valves and faults as the test sets them."""
+
+    def __init__(self, q0: np.ndarray) -> None:
+        self.q, self.now, self.until = q0.copy(), 0.0, 0.0
+        self.valves: list[tuple[str, bool]] = []
+        self.empty = False  # the jaws' closed-on-nothing switch
+        self.fault_cause: str | None = None
+        self.played = 0
+
+    def play(self, traj) -> None:
+        self.until = self.now + traj.duration
+        self.q = traj.sample(traj.duration)[0]
+        self.played += 1
+
+    def busy(self) -> bool:
+        return self.now < self.until
+
+    def joints(self) -> np.ndarray:
+        return self.q.copy()
+
+    def set_valve(self, name: str, on: bool) -> None:
+        self.valves.append((name, on))
+
+    def gripper_closed_empty(self) -> bool | None:
+        return self.empty
+
+    def fault(self) -> str | None:
+        return self.fault_cause
+
+
+class FakeTracks:
+    """Cuttings on a belt at 50 mm/s, each known to a fraction of a millimetre."""
+
+    def __init__(self, xs: list[float], y: float, z: float, stem: float) -> None:
+        cov = np.diag([1e-8, 1e-8, 1e-8, 1e-8])
+        self._tracks = {i: TrackState(i, 0.0, np.array([x, y]), np.array([0.05, 0.0]), 0.0, 0.01, cov, 10, 0,
+                                      True, z, stem) for i, x in enumerate(xs)}
+        self.retired: list[int] = []
+        self.disturbed: list[int] = []
+
+    def tracks(self) -> list[TrackState]:
+        return list(self._tracks.values())
+
+    def predict(self, ident: int, stamp: float) -> TrackState:
+        t = self._tracks[ident]
+        return replace(t, stamp=stamp, xy=t.xy + t.velocity * (stamp - t.stamp))
+
+    def retire(self, ident: int) -> None:
+        self.retired.append(ident)
+        del self._tracks[ident]
+
+    def disturb(self, ident: int) -> None:
+        self.disturbed.append(ident)
+
+
+@pytest.fixture
+def rig(cfg, arm, tmp_path):
+    fake = FakeArm(arm.home + np.array([0.2, 0.0, 0.0, 0.0, 0.0, 0.0]))  # the arm away from home: it homes first
+    pick_y = sum(cfg.belt.pick_y) / 2
+    tracks = FakeTracks([cfg.belt.pick_x[0] - 0.01, cfg.belt.pick_x[0] - 0.25], pick_y, cfg.belt.height + 0.003,
+                        cfg.insertion.grip_to_stem_end)
+    book = TrayBook.open(tmp_path / "traybook.json", cfg.tray.rows * cfg.tray.cols)
+    cycle = make_cycle(cfg, arm, fake, tracks, book, shipped_calibration().T_base_camera, period=PERIOD)
+    return cycle, fake, tracks, book
+
+
+def _run(cycle, fake: FakeArm, t0: float, until, limit_s: float = 20.0) -> float:
+    t = t0
+    while t < t0 + limit_s:
+        fake.now = t
+        cycle.step(t)
+        if until():
+            return t
+        t = round(t + PERIOD, 9)
+    raise AssertionError(f"not reached within {limit_s} s: {cycle.state} ({cycle.phase}), {cycle.waiting}")
+
+
+def test_one_cutting_goes_through_every_phase_with_the_valves_in_order(rig):
+    cycle, fake, tracks, book = rig
+    cycle.start(0.0)
+    assert cycle.state == "homing" and fake.valves == [("belt", True)]
+    seen = []
+    t = _run(cycle, fake, 0.0, lambda: (seen.append(cycle.phase) if not seen or seen[-1] != cycle.phase else None)
+             or bool(cycle.records))
+    assert [p for p in seen if p != Phase.WAIT] == [Phase.HOMING, Phase.APPROACH, Phase.CLOSING, Phase.TRANSFER,
+                                                    Phase.PUSHING, Phase.OPENING, Phase.RELEASED]
+    assert fake.valves == [("belt", True), ("gripper", True), ("push", True), ("gripper", False), ("push", False)]
+    rec = cycle.records[0]
+    assert rec.outcome == "planted" and rec.track == 0 and tracks.retired == [0]  # the most downstream first
+    assert book.state[rec.cell] == PLANTED and rec.t_start < rec.t_grasp < rec.t_insert <= t
+    assert 0 < rec.lower_bound_s < rec.t_end - rec.t_start
+
+
+def test_a_grasp_on_nothing_gives_the_cell_back_and_goes_for_the_cutting_once_more(rig):
+    cycle, fake, tracks, book = rig
+    fake.empty = True
+    cycle.start(0.0)
+    t = _run(cycle, fake, 0.0, lambda: len(cycle.records) == 1)
+    first = cycle.records[0]
+    assert first.outcome == "missed" and first.retry and tracks.disturbed == [first.track]
+    assert ("gripper", False) in fake.valves and book.state[first.cell] == EMPTY
+    t = _run(cycle, fake, t, lambda: len(cycle.records) == 2)
+    second = cycle.records[1]
+    assert second.track == first.track and second.outcome == "missed"
+    assert not second.retry and tracks.disturbed == [first.track]  # retries = 1: not a target again
+    assert book.count(RESERVED) == 0 and book.count(PLANTED) == 0
+
+
+def test_a_fault_before_the_push_gives_the_tray_cell_back(rig):
+    cycle, fake, tracks, book = rig
+    cycle.start(0.0)
+    t = _run(cycle, fake, 0.0, lambda: cycle.phase == Phase.TRANSFER)
+    cell = cycle.records[0].cell if cycle.records else cycle._cur_cell
+    assert book.state[cell] == RESERVED
+    fake.fault_cause = "following_error: joint 2"
+    _run(cycle, fake, t, lambda: cycle.state == "fault", 1.0)
+    assert book.state[cell] == EMPTY and book.count(RESERVED) == 0
+
+
+def test_a_pause_takes_effect_between_cuttings(rig):
+    cycle, fake, tracks, book = rig
+    cycle.start(0.0)
+    t = _run(cycle, fake, 0.0, lambda: cycle.phase == Phase.APPROACH)
+    cycle.pause()
+    t = _run(cycle, fake, t, lambda: bool(cycle.records))
+    assert cycle.records[0].outcome == "planted"  # the cutting in hand is finished
+    played = fake.played
+    with pytest.raises(AssertionError):
+        _run(cycle, fake, t, lambda: cycle.phase == Phase.APPROACH, 3.0)
+    assert fake.played == played and cycle.state == "paused"
+    cycle.resume()
+    _run(cycle, fake, t + 3.0, lambda: cycle.phase == Phase.APPROACH, 5.0)
+    assert not math.isnan(cycle.records[0].turn)
