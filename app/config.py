@@ -252,9 +252,10 @@ def check_keys(table: dict[str, Any], path: Path | str, prefix: str = "") -> Non
             check_keys(v, path, key)
 
 
-def parse(table: dict[str, Any], path: Path | str = "<memory>") -> CellConfig:
-    """Validate a parsed TOML table into a CellConfig."""
-    check_keys(table, path)
+def parse(table: dict[str, Any], path: Path | str = "<memory>", strict: bool = True) -> CellConfig:
+    """Validate a parsed TOML table into a CellConfig; `strict`: refuse keys no part of the cell reads."""
+    if strict:
+        check_keys(table, path)
     r = Reader(path, table)
     tool = r.section("tool")
     layout = r.section("layout")
@@ -301,8 +302,9 @@ def parse(table: dict[str, Any], path: Path | str = "<memory>") -> CellConfig:
     )
 
 
-def load(path: Path | str | None = None) -> CellConfig:
-    """Read and validate a cell configuration file (the shipped defaults when path is None)."""
+def load(path: Path | str | None = None, strict: bool = True) -> CellConfig:
+    """Read and validate a cell configuration file (the shipped defaults when path is None); not `strict`: a
+    key no part of this version reads is let pass (a recording made by another version)."""
     p = Path(path) if path is not None else DEFAULT_PATH
     try:
         text = p.read_text(encoding="utf-8")
@@ -312,4 +314,4 @@ def load(path: Path | str | None = None) -> CellConfig:
         table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(p, "<file>", f"valid TOML ({e})") from None
-    return parse(table, p)
+    return parse(table, p, strict)

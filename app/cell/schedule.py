@@ -30,6 +30,9 @@ log = logging.getLogger("cell")
 
 
 class LockstepPlant(Protocol):
+    def at(self, t: float) -> None:
+        """The plant's time is now t (s): a frame read now shows the world at t."""
+
     def step(self, t: float) -> None:
         """Answer the control cycle just run, at cell time t (s)."""
 
@@ -46,10 +49,10 @@ class RealTime:
         # that another process preempts while it holds the GIL would hold the loop off until it runs again.
         self._boost = cell.control.realtime_priority > 0
         self._boosted: int | None = None  # the thread that step() boosted
-        self.perception = PerceptionThread(cell.parts.source, cell.pipeline, cell.sink, boost=self._boost)
         self._camera_fault = False
         self._last_cycle = -1
         try:
+            self.perception = PerceptionThread(cell.parts.source, cell.pipeline, cell.sink, boost=self._boost)
             self.loop.start()
             self.loop.enable()
             try:
@@ -64,10 +67,10 @@ class RealTime:
         self.t = time.monotonic()
 
     def healthy(self) -> bool:
-        """The control thread is alive and has cycled since the last call (the notify thread's, every ≥ 0.25 s),
-        and perception is running."""
+        """The control thread is alive and has cycled since the last call (the notify thread's, every ≥ 0.25 s).
+        A perception that failed is the controlled stop's to handle (step()), not the watchdog's."""
         cycle = self.loop.status.cycle
-        ok = self.loop.died is None and cycle != self._last_cycle and self.perception.alive()
+        ok = self.loop.died is None and cycle != self._last_cycle
         self._last_cycle = cycle
         return ok
 
@@ -98,7 +101,8 @@ class RealTime:
 
     def close(self) -> None:
         try:
-            self.perception.close()
+            if hasattr(self, "perception"):
+                self.perception.close()
         finally:
             try:
                 self.cell.close()
@@ -112,9 +116,10 @@ class Lockstep:
     """The cell on a simulated clock (the plant's ManualClock), one control period per `step()`."""
 
     def __init__(self, cell: Cell, plant: LockstepPlant, frame_rate: float, latency: float) -> None:
-        if not isinstance(cell.parts.clock, ManualClock):
-            raise ValueError("lockstep needs the plant's simulated clock (a ManualClock)")
         self.cell, self.plant = cell, plant
+        if not isinstance(cell.parts.clock, ManualClock):
+            self.close()
+            raise ValueError("lockstep needs the plant's simulated clock (a ManualClock)")
         self.cycle, self.book, self.loop = cell.cycle, cell.book, cell.loop
         self.clock: ManualClock = cell.parts.clock
         self.period = cell.period
@@ -152,6 +157,7 @@ class Lockstep:
 
     def step(self) -> None:
         t = self.t
+        self.plant.at(t)
         if t >= self._next_frame:
             frame = self.cell.parts.source.read()
             self.cell.sink.frame(frame)

@@ -28,7 +28,7 @@ import numpy as np
 
 from app.kinematics.fk import tool_velocity_batch
 from app.kinematics.model import ArmModel
-from app.planning.errors import NoPath
+from app.planning.errors import NoPath, OutOfLimits
 from app.planning.trajectory import JointTrajectory, PolySegment
 
 TCP_SAMPLES = 12  # per segment, for the TCP speed inside the optimisers; the final check is at 1 kHz
@@ -73,7 +73,7 @@ def validate(model: ArmModel, waypoints: np.ndarray, limits: Limits) -> np.ndarr
     if out.any():
         i, j = np.argwhere(out)[0]
         name = ("start", "via 1", "via 2", "goal")[i]
-        raise ValueError(f"{name}: J{j + 1} = {np.degrees(w[i, j]):.1f}° is outside "
+        raise OutOfLimits(f"{name}: J{j + 1} = {np.degrees(w[i, j]):.1f}° is outside "
                          f"[{np.degrees(model.lower[j]):.0f}°, {np.degrees(model.upper[j]):.0f}°]")
     for name, v in (("velocity", limits.velocity), ("acceleration", limits.acceleration)):
         v = np.asarray(v, dtype=float)

@@ -137,7 +137,7 @@ def _context(rec: Recording) -> _Context:
                 files[name] = Path(tmp) / name
                 files[name].write_bytes(rec.attachments[name])
         try:
-            cfg = config.load(files["cell.toml"])
+            cfg = config.load(files["cell.toml"], strict=False)  # made by whatever version recorded it
             # The files the cell read, where attached: bit for bit what it computed with.
             if "camera.yaml" in files:
                 cam = calibration.load_camera(files["camera.yaml"])

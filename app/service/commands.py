@@ -196,14 +196,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
             sink.close()
             raise
         source = None  # the cell owns it now
-        service = Service(cell, s, sink, notifier)
-        server = ControlServer(s.socket, s.socket_group, service.handle)
         try:
+            service = Service(cell, s, sink, notifier)
+            server = ControlServer(s.socket, s.socket_group, service.handle)
             server.start()
-        except CtlError as e:
+        except BaseException as e:
             cell.close()
             sink.close()
-            raise StartError(str(e)) from None
+            if isinstance(e, CtlError):
+                raise StartError(str(e)) from None
+            raise
         try:
             return service.run()
         finally:
@@ -254,5 +256,9 @@ def _compose(cfg, s, source, detector, sink: Sink, camera, args: argparse.Namesp
         return Lockstep(cell, plant, sc.frame_rate, sc.perception_latency)
     scheduler = RealTime(cell)
     if plant is not None:
-        plant.start_world()
+        try:
+            plant.start_world()
+        except BaseException:
+            scheduler.close()
+            raise
     return scheduler

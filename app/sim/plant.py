@@ -16,9 +16,11 @@ Two ways to run, as the cell's two schedulers need:
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import logging
 import multiprocessing
+import os
 import socket
 import sys
 import threading
@@ -226,6 +228,10 @@ class TwinPlant:
             done.set()
             helper.join()
 
+    def at(self, t: float) -> None:
+        """Lockstep: the world's time is t (a frame read now renders it then)."""
+        self.t = t
+
     def step(self, t: float) -> None:
         """Lockstep: the drives take this period's frames, the world answers the outputs at time t."""
         self.t = t
@@ -301,33 +307,52 @@ class TwinProcess:
         self.clock: Clock = MonotonicClock()
         cam = truth.CAMERA
         self._shape = (cam.height, cam.width)
-        self._shm = shared_memory.SharedMemory(create=True, size=cam.height * cam.width * 5)
-        ours, theirs = pair()
-        ctx = multiprocessing.get_context("spawn")  # never fork a process that holds torch's threads
-        self._conn, child = ctx.Pipe()
         self._lock = threading.Lock()
-        self._proc = ctx.Process(target=_plant_main, args=(cfg, sc, theirs, child, self._shm.name), daemon=True,
-                                 name="cuttage-twin")
-        self._proc.start()
-        theirs.close()
-        child.close()
-        try:
-            ready = self._conn.poll(60.0) and self._conn.recv()
-        except (EOFError, OSError):
-            ready = None
-        if ready != ("ready",):
-            self.close()
-            raise RuntimeError(f"the twin's process did not start: {ready!r}")
-        self.bus = FdBus(ours, channel="twin")
-        self.source = RemoteCamera(self)
+        self._closed = False
+        self._broken: str | None = None  # the request channel is out of step: nothing more is asked
+        self._proc = None
         self._t0: float | None = None
+        self._shm = shared_memory.SharedMemory(create=True, size=cam.height * cam.width * 5)
+        # Closed before multiprocessing's own exit hook, which would wait for ever on a child that ignores
+        # SIGTERM: whoever forgets close() still ends the twin.
+        atexit.register(self.close)
+        ours, theirs = pair()
+        try:
+            ctx = multiprocessing.get_context("spawn")  # never fork a process that holds torch's threads
+            self._conn, child = ctx.Pipe()
+            self._proc = ctx.Process(target=_plant_main, args=(cfg, sc, theirs, child, self._shm.name),
+                                     daemon=True, name="cuttage-twin")
+            self._proc.start()
+            theirs.close()
+            child.close()
+            try:
+                ready = self._conn.poll(60.0) and self._conn.recv()
+            except (EOFError, OSError):
+                ready = None
+            if ready != ("ready",):
+                raise RuntimeError(f"the twin's process did not start: {ready!r}")
+            self.bus = FdBus(ours, channel="twin")
+        except BaseException:
+            ours.close()
+            theirs.close()
+            self.close()
+            raise
+        self.source = RemoteCamera(self)
 
     def _call(self, *request: object, timeout: float = 10.0) -> object:
         with self._lock:
-            self._conn.send(request)
-            if not self._conn.poll(timeout):
-                raise TimeoutError(f"the twin's process did not answer {request[0]!r} within {timeout:g} s")
-            kind, value = self._conn.recv()
+            return self._ask(request, timeout)
+
+    def _ask(self, request: tuple, timeout: float) -> object:
+        """One request, its reply (the caller holds the lock). After a reply that did not come in time the
+        channel is out of step (the late reply would answer the next request): nothing more is asked."""
+        if self._broken:
+            raise RuntimeError(self._broken)
+        self._conn.send(request)
+        if not self._conn.poll(timeout):
+            self._broken = f"the twin's process did not answer {request[0]!r} within {timeout:g} s"
+            raise TimeoutError(self._broken)
+        kind, value = self._conn.recv()
         if kind == "error":
             raise RuntimeError(f"the twin's process: {value}")
         return value
@@ -354,15 +379,23 @@ class TwinProcess:
         self._call("inject", fault, args)
 
     def frame(self, timeout: float) -> Frame:
-        seq, stamp = self._call("frame", timeout, timeout=timeout + 5.0)
         h, w = self._shape
-        buf = np.ndarray((h * w * 5,), np.uint8, self._shm.buf)
-        rgb = buf[: h * w * 3].reshape(h, w, 3).copy()
-        depth = buf[h * w * 3:].view(np.uint16).reshape(h, w).copy()
+        with self._lock:  # the next frame is not rendered into the buffer while this one is copied out
+            seq, stamp = self._ask(("frame", timeout), timeout + 5.0)
+            buf = np.ndarray((h * w * 5,), np.uint8, self._shm.buf)
+            rgb = buf[: h * w * 3].reshape(h, w, 3).copy()
+            depth = buf[h * w * 3:].view(np.uint16).reshape(h, w).copy()
+            del buf
         return Frame(rgb, depth, stamp, seq)
 
     def close(self) -> None:
-        if self._proc.is_alive():
+        """The twin's process ended (asked, then killed), the wire, the pipe and the shared memory released;
+        idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        atexit.unregister(self.close)
+        if self._proc is not None and self._proc.is_alive():
             try:
                 self._call("close", timeout=5.0)
             except (TimeoutError, RuntimeError, OSError, EOFError):
@@ -373,9 +406,11 @@ class TwinProcess:
                 self._proc.join(2.0)
         if hasattr(self, "bus"):
             self.bus.shutdown()
-        self._conn.close()
+        if hasattr(self, "_conn"):
+            self._conn.close()
         self._shm.close()
-        self._shm.unlink()
+        with contextlib.suppress(FileNotFoundError):
+            self._shm.unlink()
 
 
 class RemoteCamera:
@@ -424,9 +459,14 @@ def _plant_main(cfg: CellConfig, sc: SimConfig, wire: socket.socket, conn, shm_n
     h, w = truth.CAMERA.height, truth.CAMERA.width
     buf = np.ndarray((h * w * 5,), np.uint8, shm.buf)
     conn.send(("ready",))
+    parent = os.getppid()
     try:
         while True:
             try:
+                if not conn.poll(1.0):
+                    if os.getppid() != parent:  # the cell's process died without closing us
+                        break
+                    continue
                 request = conn.recv()
             except EOFError:  # the cell's process is gone
                 break

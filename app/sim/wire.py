@@ -69,11 +69,19 @@ class NodeWire(NodeSide, VirtualBus):
 
 
 class NodeFdWire(NodeSide, FdBus):
-    """Over a socket carrying struct can_frame, the master in another process."""
+    """Over a socket carrying struct can_frame, the master in another process. A frame the master is not there
+    to take (its receive queue full) is lost, as on a bus, not the end of the nodes' thread."""
 
     def __init__(self, sock: socket.socket, clock: Clock) -> None:
         FdBus.__init__(self, sock, channel="sim-drives")
         self._init_node_side(clock)
+        self.lost = 0
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        try:
+            super().send(msg, timeout)
+        except can.CanOperationError:
+            self.lost += 1
 
 
 class MasterWire(VirtualBus):
