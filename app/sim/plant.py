@@ -33,7 +33,7 @@ import numpy as np
 from app.calibration import CameraInfo
 from app.config import CellConfig
 from app.control.clock import Clock, ManualClock, MonotonicClock
-from app.control.loop import boost
+from app.control.loop import realtime
 from app.control.settings import ControlSettings
 from app.kinematics.fk import fk
 from app.kinematics.model import ArmModel
@@ -46,16 +46,20 @@ from app.sim.world import Held, World, WorldConfig
 log = logging.getLogger("sim")
 
 # In real time the setpoint stream is still a Python thread that waits for the GIL whenever another thread of
-# the cell holds it, and on a machine whose cores other processes share it waits longer (the holder is
-# preempted): a cycle is late far more often than on the line's Jetson, where the cell has its cores. Until
-# the cyclic exchange runs off the GIL, the threaded twin counts a cycle late only past a whole period,
-# latches only when half the window is late, and its drives give the master up after 25 missing SYNCs
-# (100 ms) rather than 2. The heartbeat, following-error, feedback and every other check are the line's.
+# the cell holds it (a garbage collection's full pass among them), and on a machine whose cores other
+# processes share it waits longer (the holder is preempted): a cycle is late far more often than on the
+# line's Jetson, where the cell has its cores. Until the cyclic exchange runs off the GIL, the threaded twin
+# counts a cycle late only past a whole period, latches only when half the window is late, gives its drives
+# 25 missing SYNCs (100 ms) rather than 2 before they drop the master, and both sides 200 ms of silence
+# (heartbeats, 25 cycles without a position) rather than 50 ms and 3 cycles. Following error, EMCY, the
+# drives' states and every other check are the line's.
 THREADED_DEADLINE_SHARE = 1.0  # of the period
 THREADED_MISSED_SHARE = 0.5  # of the missed-deadline window
 THREADED_SYNC_WATCHDOG = 25  # periods
-# SCHED_FIFO for the control loop and the twin's drives where [control] asks for none: the twin's drives are
-# part of this process, and a core that other processes share must not hold them off (refused: a warning).
+THREADED_HEARTBEAT_TIMEOUT = 0.2  # s
+THREADED_FEEDBACK_CYCLES = 25
+# SCHED_FIFO for the control loop and the twin's drives where [control] asks for none, so that a core other
+# processes share does not hold them off (refused: a warning).
 THREADED_PRIORITY = 50
 
 
@@ -79,7 +83,10 @@ def twin_control(cfg: CellConfig, threaded: bool) -> ControlSettings:
     return replace(control, deadline=THREADED_DEADLINE_SHARE * control.period,
                    realtime_priority=control.realtime_priority or THREADED_PRIORITY,
                    max_missed_deadlines=max(control.max_missed_deadlines,
-                                            round(THREADED_MISSED_SHARE * control.missed_deadline_window)))
+                                            round(THREADED_MISSED_SHARE * control.missed_deadline_window)),
+                   feedback_timeout=max(control.feedback_timeout, THREADED_FEEDBACK_CYCLES),
+                   bus=replace(control.bus, heartbeat_timeout=max(control.bus.heartbeat_timeout,
+                                                                  THREADED_HEARTBEAT_TIMEOUT)))
 
 
 class WorldClock:
@@ -451,9 +458,12 @@ def _plant_main(cfg: CellConfig, sc: SimConfig, wire: socket.socket, conn, shm_n
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     # The renderer must not hold the drives' thread off for the default 5 ms, nor, preempted by other processes
-    # while it holds this process's GIL, for longer.
-    sys.setswitchinterval(twin_control(cfg, True).gil_switch_interval)
-    boost("sim camera")
+    # while it holds this process's GIL, for longer: it runs at real-time priority below the drives'. It
+    # renders only when the cell asks for a frame (about a fifth of a core here), far from the kernel's
+    # real-time throttling.
+    control = twin_control(cfg, True)
+    sys.setswitchinterval(control.gil_switch_interval)
+    realtime(max(1, control.realtime_priority - 10), "sim camera")
     shm = shared_memory.SharedMemory(name=shm_name)
     plant = TwinPlant(cfg, sc, threaded=True, wire=wire)
     h, w = truth.CAMERA.height, truth.CAMERA.width
