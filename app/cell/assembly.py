@@ -56,7 +56,6 @@ class Parts:
     clock: Clock
     booting: Callable[[], AbstractContextManager] = contextlib.nullcontext
     close: Callable[[], None] = lambda: None
-    name: str = "hardware"
     control: ControlSettings | None = None  # the plant's own limits where it needs others than [control]
 
 

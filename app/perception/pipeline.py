@@ -80,15 +80,11 @@ class PerceptionThread:
         self.sink = sink or NullSink()
         self.results: queue.Queue[Perceived] = queue.Queue(maxsize=capacity)
         self.error: str | None = None
-        self.frame_s: list[float] = []  # each frame's chain time, for the benches
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="perception", daemon=True)
 
     def start(self) -> None:
         self._thread.start()
-
-    def alive(self) -> bool:
-        return self._thread.is_alive()
 
     def _run(self) -> None:
         from app.control.loop import boost
@@ -102,7 +98,6 @@ class PerceptionThread:
                     raise CameraError("the camera ended its stream")
                 self.sink.frame(frame)
                 got = self.pipeline.process(frame)
-                self.frame_s.append(got.chain_s)
                 try:
                     self.results.put_nowait(got)
                 except queue.Full:  # the cell thread is behind: the oldest is the least useful

@@ -45,4 +45,4 @@ def line_parts(cfg: CellConfig, source: FrameSource) -> Parts:
         finally:
             bus.shutdown()
 
-    return Parts(source=source, bus=bus, clock=MonotonicClock(), close=close, name="hardware")
+    return Parts(source=source, bus=bus, clock=MonotonicClock(), close=close)

@@ -30,7 +30,7 @@ log = logging.getLogger("sim")
 
 def twin_parts(plant: TwinPlant | TwinProcess) -> Parts:
     return Parts(source=plant.source, bus=plant.bus, clock=plant.clock, booting=plant.booting,
-                 close=plant.close, name="twin", control=plant.control)
+                 close=plant.close, control=plant.control)
 
 
 def shipped_calibration() -> Calibration:

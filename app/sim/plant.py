@@ -427,7 +427,6 @@ class RemoteCamera:
         self.plant = plant
         self.camera: CameraInfo = truth.CAMERA
         self.failed: str | None = None  # an injected camera fault (tests, fault benches)
-        self.frames = 0
 
     def read(self, timeout: float = 1.0) -> Frame | None:
         if self.failed:
@@ -438,7 +437,6 @@ class RemoteCamera:
             raise CameraError(f"the simulated camera: {e}") from None
         if self.failed:
             raise CameraError(self.failed)
-        self.frames += 1
         return frame
 
     def kept(self) -> float | None:
