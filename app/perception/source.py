@@ -3,7 +3,7 @@
 One small interface, as python-can's bus: `read(timeout)` gives the next Frame, or None when a finite source
 (a recording) has no more; a camera that is missing raises CameraError when opened, one that stops delivering
 raises CameraError from `read` once `timeout` has passed — never a hang. Implementations: the LeTMC-520
-(`app.perception.letmc520`), MCAP replay (`app.record`), the simulated camera (`app.sim.camera`).
+(`app.perception.letmc520`), MCAP replay (`app.record`), the twin's camera (`app.sim.plant`).
 """
 
 from __future__ import annotations

@@ -14,13 +14,14 @@ master gets its own end of the wire (`master_bus`), through which bus-off and st
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import queue
 import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import can
@@ -297,7 +298,8 @@ def control_on_sim(settings: ControlSettings, q0: np.ndarray, lockstep: bool = F
     master = Master(sim.master_bus, settings, clock)
     try:
         if lockstep:
-            _boot_in_sim_time(master, sim, clock)
+            with pumped(sim, clock):
+                master.boot()
         else:
             sim.start()
             master.boot()
@@ -311,8 +313,10 @@ def control_on_sim(settings: ControlSettings, q0: np.ndarray, lockstep: bool = F
     return SimRig(settings, sim, master, valves, loop, clock, lockstep)
 
 
-def _boot_in_sim_time(master: Master, sim: SimulatedDrives, clock: ManualClock) -> None:
-    """Boot blocks on SDO answers: pump the drives from a helper thread, a millisecond of cell time a turn."""
+@contextlib.contextmanager
+def pumped(sim: SimulatedDrives, clock: ManualClock) -> Iterator[None]:
+    """While the master boots in lockstep (it blocks on SDO answers): the drives pumped from a helper thread,
+    a millisecond of cell time a turn."""
     done = threading.Event()
 
     def pump() -> None:
@@ -324,7 +328,7 @@ def _boot_in_sim_time(master: Master, sim: SimulatedDrives, clock: ManualClock) 
     helper = threading.Thread(target=pump, name="sim-boot", daemon=True)
     helper.start()
     try:
-        master.boot()
+        yield
     finally:
         done.set()
         helper.join()

@@ -25,7 +25,6 @@ import socket
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -40,7 +39,7 @@ from app.kinematics.model import ArmModel
 from app.perception.frame import Frame
 from app.perception.source import CameraError
 from app.sim import render, truth
-from app.sim.drives import SYNC_WATCHDOG, SimulatedDrives
+from app.sim.drives import SYNC_WATCHDOG, SimulatedDrives, pumped
 from app.sim.world import Held, World, WorldConfig
 
 log = logging.getLogger("sim")
@@ -50,14 +49,16 @@ log = logging.getLogger("sim")
 # processes share it waits longer (the holder is preempted): a cycle is late far more often than on the
 # line's Jetson, where the cell has its cores. Until the cyclic exchange runs off the GIL, the threaded twin
 # counts a cycle late only past a whole period, latches only when half the window is late, gives its drives
-# 25 missing SYNCs (100 ms) rather than 2 before they drop the master, and both sides 200 ms of silence
-# (heartbeats, 25 cycles without a position) rather than 50 ms and 3 cycles. Following error, EMCY, the
-# drives' states and every other check are the line's.
+# 25 missing SYNCs (100 ms) rather than 2 before they drop the master, both sides 200 ms of silence
+# (heartbeats, 25 cycles without a position) rather than 50 ms and 3 cycles, and a following error of
+# 0.15 rad rather than 0.05 (a position 17 ms stale reads as 0.05 rad at J4's 3 rad/s). EMCY, the drives'
+# states and every other check are the line's.
 THREADED_DEADLINE_SHARE = 1.0  # of the period
 THREADED_MISSED_SHARE = 0.5  # of the missed-deadline window
 THREADED_SYNC_WATCHDOG = 25  # periods
 THREADED_HEARTBEAT_TIMEOUT = 0.2  # s
 THREADED_FEEDBACK_CYCLES = 25
+THREADED_FOLLOWING_ERROR = 0.15  # rad
 # SCHED_FIFO for the control loop and the twin's drives where [control] asks for none, so that a core other
 # processes share does not hold them off (refused: a warning).
 THREADED_PRIORITY = 50
@@ -85,6 +86,7 @@ def twin_control(cfg: CellConfig, threaded: bool) -> ControlSettings:
                    max_missed_deadlines=max(control.max_missed_deadlines,
                                             round(THREADED_MISSED_SHARE * control.missed_deadline_window)),
                    feedback_timeout=max(control.feedback_timeout, THREADED_FEEDBACK_CYCLES),
+                   following_error=max(control.following_error, THREADED_FOLLOWING_ERROR),
                    bus=replace(control.bus, heartbeat_timeout=max(control.bus.heartbeat_timeout,
                                                                   THREADED_HEARTBEAT_TIMEOUT)))
 
@@ -116,12 +118,9 @@ class TwinCamera:
         self._seq = 0
         self._closed = threading.Event()
         self._next: float | None = None
-        self.taken = 0  # real time: frames read, against the slots the camera had (`slots()`)
-        self.failed: str | None = None  # an injected camera fault (tests, fault benches)
+        self.taken = 0  # real time: frames read, against the slots the camera had (`kept()`)
 
     def read(self, timeout: float = 1.0) -> Frame | None:
-        if self.failed:
-            raise CameraError(self.failed)
         p = self.plant
         if p.threaded:
             stamp = self._wait_slot(timeout)
@@ -146,8 +145,6 @@ class TwinCamera:
             raise CameraError(f"the simulated camera's next frame is {self._next - now:.1f} s away")
         if self._closed.wait(max(0.0, self._next - now)):
             raise CameraError("the simulated camera was closed")
-        if self.failed:
-            raise CameraError(self.failed)
         slot = self._next
         self._next += self.period
         self.taken += 1
@@ -212,28 +209,10 @@ class TwinPlant:
     def world_time(self) -> float:
         return self.world_clock.at(time.monotonic()) if self.threaded else self.t
 
-    @contextlib.contextmanager
-    def booting(self) -> Iterator[None]:
-        """While the master boots (it blocks on SDO answers): in lockstep the drives are pumped from a helper
-        thread, a millisecond of cell time a turn; in real time they answer on their own thread."""
-        if self.threaded:
-            yield
-            return
-        done = threading.Event()
-
-        def pump() -> None:
-            while not done.is_set():
-                self.drives.step()
-                self.clock.advance(1_000_000)
-                done.wait(0.0001)
-
-        helper = threading.Thread(target=pump, name="sim-boot", daemon=True)
-        helper.start()
-        try:
-            yield
-        finally:
-            done.set()
-            helper.join()
+    def booting(self) -> contextlib.AbstractContextManager:
+        """While the master boots: in lockstep the drives pumped on simulated time (drives.pumped); in real
+        time they answer on their own thread."""
+        return contextlib.nullcontext() if self.threaded else pumped(self.drives, self.clock)
 
     def at(self, t: float) -> None:
         """Lockstep: the world's time is t (a frame read now renders it then)."""
