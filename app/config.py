@@ -203,6 +203,7 @@ def _arm(r: Reader) -> ArmConfig:
 # Keys the cell reads that the shipped file leaves out (commented there): the rest of the schema is the
 # shipped file itself, so a key it does not name, a typo among them, is refused rather than ignored.
 OPTIONAL_KEYS = {
+    "bus": ("emcy_warnings",),
     "bus.drives": ("eds",),
     "camera": ("calibration", "handeye", "registration"),
     "service": ("weights", "socket_group"),

@@ -32,7 +32,7 @@ def test_a_drive_that_will_not_enable_leaves_no_thread_running_and_no_drive_enab
     plant.drives.lose_link(2)  # J3's connector comes loose after boot: it never reports Operation Enabled
     with pytest.raises(StartError, match="drives"):
         RealTime(cell)
-    assert cell.loop._thread is None  # the control thread ended
+    assert not cell.loop.running  # the control thread ended
     assert plant.bus._is_shutdown and plant.drives.wire._is_shutdown  # the plant's parts closed after it
     others = [d for j, d in enumerate(plant.drives.drives) if j != 2]
     assert all(d.state is not State.OPERATION_ENABLED for d in others)

@@ -32,9 +32,11 @@ def settings(cfg) -> ControlSettings:
     return ControlSettings.from_config(cfg)
 
 
-@pytest.fixture
-def rig(settings, cfg):
-    r = control_on_sim(settings, cfg.arm.home, lockstep=True)
+@pytest.fixture(params=["c", "python"])
+def rig(request, settings, cfg):
+    """The lockstep rig on each stream: the real-time core and the Python loop must agree on every check."""
+    r = control_on_sim(dataclasses.replace(settings, rt_core=request.param), cfg.arm.home, lockstep=True)
+    assert r.loop.rt_core == request.param
     r.loop.enable()
     r.wait_for(lambda st: st.mode is Mode.HOLDING, 1.0)
     yield r
@@ -55,7 +57,11 @@ def test_boot_configures_every_drive_for_csp_and_the_io_node(rig, settings):
         assert d.value(0x1600, 0) == 2 and [d.value(0x1600, i) for i in (1, 2)] == [0x60400010, 0x607A0020]
         assert d.value(0x1A00, 0) == 2 and [d.value(0x1A00, i) for i in (1, 2)] == [0x60410010, 0x60640020]
         assert d.value(0x1400, 2) == d.value(0x1800, 2) == 1  # both on SYNC
-        assert all(d.value(0x1400 + k, 1) & 0x8000_0000 for k in (1, 2, 3))  # the other PDOs off
+        others = [c + k for c in (0x1400, 0x1800) for k in (1, 2, 3) if c + k in d.node.object_dictionary]
+        assert len(others) == (2 if j == 5 else 6)  # the wrist's drive has two PDOs a direction
+        assert all(d.value(c, 1) & 0x8000_0000 for c in others)  # the other PDOs off
+        # Every TPDO keeps bit 30 (no RTR): the drive refuses a COB-ID without it.
+        assert all(d.value(0x1800 + k, 1) & 0x4000_0000 for k in range(4) if 0x1800 + k in d.node.object_dictionary)
         assert d.value(0x1017) == 20 and d.value(0x1016, 1) == (s.master_node << 16) | 50
         assert d.value(cia402.ABORT_CONNECTION) == cia402.ABORT_QUICK_STOP
         assert d.value(cia402.QUICK_STOP_OPTION) == cia402.QUICK_STOP_HOLD
@@ -199,11 +205,13 @@ def _tolerant(settings: ControlSettings, **bus) -> ControlSettings:
                                bus=dataclasses.replace(settings.bus, heartbeat_timeout=1.0, **bus))
 
 
-@pytest.mark.parametrize("sync_source", ["loop", "periodic"])
-def test_real_time_threads_stream_a_move_and_disable(settings, cfg, standard, sync_source):
+@pytest.mark.parametrize(("rt_core", "sync_source"), [("c", "auto"), ("python", "loop"), ("python", "periodic")])
+def test_real_time_threads_stream_a_move_and_disable(settings, cfg, standard, rt_core, sync_source):
     w, traj = standard
-    r = control_on_sim(_tolerant(settings, sync_source=sync_source), w[0], sync_watchdog=250)
+    tolerant = dataclasses.replace(_tolerant(settings, sync_source=sync_source), rt_core=rt_core)
+    r = control_on_sim(tolerant, w[0], sync_watchdog=250)
     try:
+        assert r.loop.rt_core == rt_core
         assert r.loop.periodic_sync is (sync_source == "periodic")
         r.loop.enable()
         r.loop.wait_for(lambda st: st.mode is Mode.HOLDING, 2.0)
@@ -223,15 +231,22 @@ def test_real_time_threads_stream_a_move_and_disable(settings, cfg, standard, sy
 
 
 def test_the_master_boots_over_a_bus_opened_from_the_configuration(settings, cfg):
+    """python-can's bus the configuration names (its virtual one here), bridged to the simulated drives' wire."""
     sim = SimulatedDrives(settings, cfg.arm.home, clock=MonotonicClock())
     sim.start()
-    bus = open_bus(dataclasses.replace(settings.bus, interface="virtual", channel=sim.wire.channel_id))
+    bus = open_bus(dataclasses.replace(settings.bus, interface="virtual", channel="boot-from-config"))
+    side = can.Bus(interface="virtual", channel="boot-from-config")
+    bridges = [can.Notifier(side, [can.RedirectReader(sim.master_bus)], 0.01),
+               can.Notifier(sim.master_bus, [can.RedirectReader(side)], 0.01)]
     try:
         master = Master(bus, settings, MonotonicClock())
         master.boot()
         assert master.nmt_state == dict.fromkeys((1, 2, 3, 4, 5, 6, 7), 5)
         assert all(d.nmt == "OPERATIONAL" for d in sim.drives)
     finally:
+        for b in bridges:
+            b.stop(1.0)
+        side.shutdown()
         bus.shutdown()
         sim.close()
 
@@ -239,12 +254,12 @@ def test_the_master_boots_over_a_bus_opened_from_the_configuration(settings, cfg
 @pytest.mark.skipif(not os.path.exists("/sys/class/net/vcan0"), reason="no vcan0 (ip link add dev vcan0 type vcan)")
 def test_the_same_master_streams_over_socketcan_vcan0(settings, cfg, standard):
     """SocketCAN as on the Jetson (SYNC from the kernel's broadcast manager): vcan0 bridged to the simulated
-    drives' virtual wire."""
+    drives' wire."""
     w, traj = standard
     tolerant = _tolerant(settings, interface="socketcan", channel="vcan0", sync_source="auto")
     sim = SimulatedDrives(tolerant, w[0], clock=MonotonicClock(), sync_watchdog=250)
     sim.start()
-    vcan, wire = open_bus(tolerant.bus), can.Bus(interface="virtual", channel=sim.wire.channel_id)
+    vcan, wire = open_bus(tolerant.bus), sim.master_bus
     side = can.Bus(interface="socketcan", channel="vcan0")
     bridges = [can.Notifier(side, [can.RedirectReader(wire)], 0.01), can.Notifier(wire, [can.RedirectReader(side)],
                                                                                  0.01)]

@@ -313,9 +313,9 @@ def test_without_the_kernel_the_reference_runs(arm, move, reference):
 
 # --- the build script ----------------------------------------------------------------------------------
 
-def test_the_build_compiles_both_kernels_each_with_its_digest(monkeypatch, tmp_path):
-    """With a compiler that fails on the IK kernel, the planning kernel is still built (exit 1); each
-    command carries its own source's digest."""
+def test_the_build_compiles_every_kernel_each_with_its_digest(monkeypatch, tmp_path):
+    """With a compiler that fails on the IK kernel, the planning kernel and the real-time core are still built
+    (exit 1); each command carries its own source's digest; the core is a plain library (no Python headers)."""
     monkeypatch.setattr(build.Kernel, "target", lambda self: tmp_path / f"{self.name}.so")
     commands = []
 
@@ -330,8 +330,11 @@ def test_the_build_compiles_both_kernels_each_with_its_digest(monkeypatch, tmp_p
     monkeypatch.setattr(build, "find_compiler", lambda: ["cc"])
     monkeypatch.setattr(build.subprocess, "run", fake_run)
     assert build.main() == 1
-    assert [os.path.basename(c[c.index("-o") - 1]) for c in commands] == ["_ikc.c", "_plan353c.c"]
+    assert [os.path.basename(c[c.index("-o") - 1]) for c in commands] == ["_ikc.c", "_plan353c.c", "_rtcore.c"]
     assert any(a.startswith("-DIKC_SOURCE_SHA256=") for a in commands[0])
     assert any(a.startswith("-DPLAN353C_SOURCE_SHA256=") for a in commands[1])
+    assert any(a.startswith("-DRTCORE_SOURCE_SHA256=") for a in commands[2])
+    assert "-pthread" in commands[2] and not any(a.startswith("-I") for a in commands[2])
     assert not (tmp_path / "_ikc.so").exists() and (tmp_path / "_plan353c.so").exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["_plan353c.so"]  # no temporary left behind
+    # no temporary left behind
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["_plan353c.so", "_rtcore.so"]

@@ -1,21 +1,27 @@
-"""python -m app bench stream: the control loop streaming setpoints to the simulated drives, timed.
+"""python -m app bench stream: the setpoint stream to simulated drives in their own process, timed where the
+drives receive it, beside the work the cell does.
 
-The real master and control loop play the cell's standard move (planner "pso") forth and back on simulated
-CiA 402 drives on python-can's virtual bus, all in this process. With --with-perception the detector runs
-beside them in a thread on 640×512 frames, one after the other as fast as it goes ("perception":
-"detector"; where app.perception.detector cannot be built, a convolution stack of yolov5s's size,
-"torch-load"). The simulated drives run in this process too, so they take their share of the GIL and of
-the two cores; on the line they are hardware.
+The real master and stream ([control] rt_core, or --rt-core: "c" the real-time core, "python" the Python
+loop) play the cell's standard move (planner "pso") forth and back. The simulated CiA 402 drives and the I/O
+node run in a process of their own, as a line's drives are hardware, on a socket pair carrying struct
+can_frame; they timestamp every frame in the kernel (SO_TIMESTAMPNS) as it arrives. Beside the stream, in
+the cell's process: --with-perception the detector on 640×512 frames back to back ("perception":
+"detector"; where it cannot be built, a convolution stack of yolov5s's size, "torch-load"),
+--with-planning the PSO planner and the collision check of its trajectory in a loop, --with-recording the
+MCAP recorder encoding 1280×1024 frames at the camera's rate.
 
-Keys: rate_hz (cycles over the time between the first and last cycle start), period_p50_ms / period_p99_ms
-(time between successive cycle starts), jitter_p99_ms (|period − nominal|), missed_deadlines (cycles whose
-frames were not all sent within control.deadline of their scheduled start, plus slots skipped),
-bus_load_pct (every frame the master sent or received, 47 + 8·dlc·1.2 bits each, over the bitrate),
-with_perception, perception, perception_fps, late_p99_ms (cycle start after its scheduled time),
-work_p99_ms (a cycle's own work), cycles, seconds, sync_source, realtime_priority (SCHED_FIFO of the
-control thread and the simulated drives' thread, 0 = none), gil_switch_interval_ms, torch_threads,
-load_average_1min (of the whole machine: other processes share these cores), faults (how many faults
-of each kind latched during the run: each is reset and the streaming goes on from where the arm stopped).
+Keys kept from before: rate_hz, period_p50_ms / period_p99_ms / jitter_p99_ms / late_p99_ms / work_p99_ms
+(of the stream's own cycle starts), missed_deadlines (cycles not done within control.deadline of their slot,
+plus slots skipped), bus_load_pct, with_perception, perception, perception_fps, cycles, seconds,
+sync_source, realtime_priority, gil_switch_interval_ms, torch_threads, load_average_1min, faults (how many
+of each kind latched: each is reset and the streaming goes on from where the arm stopped).
+
+Where the drives receive it: rt_core ("c" or "python"), rt_priority_granted (SCHED_FIFO of the stream's
+thread), sync_source ("rt-core", "loop" or "periodic"), syncs, sync_interval_p50_ms, sync_interval_p99_dev_ms
+(|interval − period|), sync_interval_min_ms, sync_interval_max_ms, missed_setpoints (SYNCs before which a
+drive got no RPDO since the previous SYNC), with_planning, plans, with_recording, frames_recorded.
+host_wake_p99_ms / host_wake_max_ms: how late a bare native thread at the same priority woke from 4 ms
+sleeps over 5 s just before the run, under the same load: the floor this machine sets under any stream.
 """
 
 from __future__ import annotations
@@ -34,11 +40,14 @@ from collections.abc import Callable
 import numpy as np
 
 from app import config
+from app.control import rtcore
+from app.control.clock import MonotonicClock
 from app.control.loop import ControlError, Mode
 from app.control.settings import ControlSettings
+from app.control.stream import open_stream
 from app.kinematics.model import ArmModel
 from app.planning import moves, planner
-from app.sim.drives import control_on_sim
+from app.sim.drives import DrivesProcess
 
 FRAME_HW = (512, 640)
 
@@ -115,12 +124,72 @@ def timing_stats(due: np.ndarray, start: np.ndarray, end: np.ndarray, period: fl
     }
 
 
+class Planning(threading.Thread):
+    """The planner and the collision check of what it planned, back to back until stopped."""
+
+    def __init__(self, cfg: config.CellConfig, model: ArmModel, w: np.ndarray) -> None:
+        super().__init__(name="planning", daemon=True)
+        from app.planning.collision import CellGeometry
+
+        self.geometry = CellGeometry(cfg, model)
+        self.model, self.w = model, w
+        self.done = 0
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            plan = planner.plan(self.model, self.w if self.done % 2 == 0 else self.w[::-1], "pso")
+            self.geometry.check(plan.trajectory)
+            self.done += 1
+
+
+class Recording(threading.Thread):
+    """The MCAP recorder fed the camera's frames at its rate, encoding them on its own thread."""
+
+    def __init__(self, cfg: config.CellConfig, folder: str) -> None:
+        super().__init__(name="recording-feed", daemon=True)
+        from app.perception.frame import Frame
+        from app.record.recorder import Recorder, RecordingSettings
+        from app.sim import truth
+
+        cam = truth.CAMERA
+        rng = np.random.default_rng(1)
+        self.frames = [Frame(rng.integers(0, 256, (cam.height, cam.width, 3), dtype=np.uint8),
+                             rng.integers(300, 900, (cam.height, cam.width), dtype=np.uint16), 0.0, k)
+                       for k in range(2)]
+        self.recorder = Recorder(os.path.join(folder, "bench.mcap"), camera=cam, T_base_camera=truth.T_BASE_CAMERA,
+                                 settings=RecordingSettings.from_config(cfg))
+        self.period = 1.0 / cfg.section("camera").number("fps", positive=True)
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        import dataclasses as dc
+
+        k = 0
+        while not self.stop.wait(self.period):
+            self.recorder.frame(dc.replace(self.frames[k % 2], stamp=time.monotonic(), seq=k))
+            k += 1
+
+
+def sync_stats(stamps: np.ndarray, period: float) -> dict:
+    iv = np.diff(stamps) * 1e3
+    if iv.size == 0:
+        return {"syncs": int(stamps.size)}
+    return {"syncs": int(stamps.size), "sync_interval_p50_ms": round(float(np.percentile(iv, 50)), 4),
+            "sync_interval_p99_dev_ms": round(float(np.percentile(np.abs(iv - period * 1e3), 99)), 4),
+            "sync_interval_min_ms": round(float(iv.min()), 4), "sync_interval_max_ms": round(float(iv.max()), 4)}
+
+
 def main(argv: list[str], config_path: str | None = None) -> int:
     p = argparse.ArgumentParser(prog="app bench stream")
     p.add_argument("--seconds", type=float, default=60.0)
     p.add_argument("--with-perception", action="store_true")
+    p.add_argument("--with-planning", action="store_true")
+    p.add_argument("--with-recording", action="store_true")
+    p.add_argument("--rt-core", choices=("c", "python"), default=None,
+                   help="the stream: the real-time core or the Python loop (default: [control] rt_core)")
     p.add_argument("--realtime", type=int, default=None, metavar="PRIO",
-                   help="SCHED_FIFO priority of the control and simulation threads (default: the configuration's)")
+                   help="SCHED_FIFO priority of the stream's and the drives' threads (default: the configuration's)")
     p.add_argument("--torch-threads", type=int, default=1)
     args = p.parse_args(argv)
     if args.seconds <= 0:
@@ -129,28 +198,55 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     settings = ControlSettings.from_config(cfg)
     if args.realtime is not None:
         settings = dataclasses.replace(settings, realtime_priority=args.realtime)
+    if args.rt_core is not None:
+        settings = dataclasses.replace(settings, rt_core=args.rt_core)
     logging.getLogger("canopen").setLevel(logging.WARNING)
     model = ArmModel.from_config(cfg)
     w = moves.standard_move(cfg, model)
     forth, back = planner.plan(model, w, "pso").trajectory, planner.plan(model, w[::-1], "pso").trajectory
 
-    perception, kind = None, None
-    if args.with_perception:
-        import torch
+    import tempfile
 
-        torch.set_num_threads(args.torch_threads)
-        kind, infer = _perception()
-        perception = Perception(infer)
-        perception.start()
-        time.sleep(2.0)  # past the first forwards (allocations, caches), as perception is up before the arm
-
-    rig = control_on_sim(settings, w[0])
-    loop, master = rig.loop, rig.master
+    workers: list[threading.Thread] = []
+    perception, kind, planning, recording = None, None, None, None
+    tmp = tempfile.TemporaryDirectory(prefix="bench-stream-")
+    # The drives keep time as hardware would: real-time priority below the stream's, in their own process.
+    drives = DrivesProcess(settings, w[0], realtime_priority=max(1, (settings.realtime_priority
+                                                                    or rtcore.CORE_PRIORITY) - 10))
+    bus = drives.bus
+    loop = None
     try:
+        if args.with_perception:
+            import torch
+
+            torch.set_num_threads(args.torch_threads)
+            kind, infer = _perception()
+            perception = Perception(infer)
+            workers.append(perception)
+        if args.with_planning:
+            planning = Planning(cfg, model, w)
+            workers.append(planning)
+        if args.with_recording:
+            recording = Recording(cfg, tmp.name)
+            workers.append(recording)
+        for t in workers:
+            t.start()
+        if workers:
+            time.sleep(2.0)  # past the first forwards and plans (allocations, caches), as the cell is up before the arm
+        host_late, host_fifo = None, None
+        if rtcore.why_not() is None:
+            host_late, host_fifo = rtcore.probe_wake(settings.period, round(5.0 / settings.period),
+                                                     settings.realtime_priority or rtcore.CORE_PRIORITY)
+        clock = MonotonicClock()
+        master, loop = open_stream(settings, bus, clock)
+        loop.start()
         loop.enable()  # a fault while enabling is reset like any other below
         first, missed0 = loop.timing.count, loop.timing.missed
-        master.reset_load()
-        t0, frames0 = time.perf_counter(), perception.done if perception else 0
+        load = loop if isinstance(loop, rtcore.CoreLoop) else master
+        load.reset_load()
+        t0, wall0 = time.perf_counter(), time.time()
+        frames0 = perception.done if perception else 0
+        plans0 = planning.done if planning else 0
         k, faults, last = 0, [], None
         while time.perf_counter() - t0 < args.seconds:
             st = loop.wait_for(lambda st: st.mode in (Mode.HOLDING, Mode.FAULTED), 30.0)
@@ -178,21 +274,41 @@ def main(argv: list[str], config_path: str | None = None) -> int:
                 continue  # faulted since: the next round resets
             k += 1
             loop.wait_for(lambda st: st.mode is not Mode.HOLDING, 1.0)
-        elapsed = time.perf_counter() - t0
-        bits, count, missed = master.bits, loop.timing.count, loop.timing.missed
+        elapsed, wall1 = time.perf_counter() - t0, time.time()
+        bits, count, missed = load.bits, loop.timing.count, loop.timing.missed
         fps = ((perception.done - frames0) / elapsed) if perception else None
+        plans = (planning.done - plans0) if planning else None
+        granted = getattr(getattr(loop, "core", None), "granted", None)
+        due, start, end = loop.timing.window(first, count)
     finally:
-        if perception is not None:
-            perception.stop.set()
-            perception.join(10.0)
-        rig.close()
-    due, start, end = loop.timing.window(first, count)
-    out = {**timing_stats(due, start, end, settings.period),
+        for t in workers:
+            t.stop.set()
+        for t in workers:
+            t.join(10.0)
+        recorded = None
+        if recording is not None:
+            recording.recorder.close()
+            recorded = recording.recorder.frames_written
+        if loop is not None:
+            loop.close()
+        stamps, missed_setpoints = drives.syncs()
+        drives.close()
+        tmp.cleanup()
+    in_run = stamps[(stamps >= wall0) & (stamps <= wall1)]
+    out = {"rt_core": loop.rt_core, "rt_priority_granted": granted,
+           **timing_stats(due, start, end, settings.period),
            "missed_deadlines": missed - missed0,
            "bus_load_pct": round(100.0 * bits / (settings.bus.bitrate * elapsed), 2),
+           "sync_source": "rt-core" if loop.rt_core == "c" else ("periodic" if loop.periodic_sync else "loop"),
+           **sync_stats(in_run, settings.period), "missed_setpoints": missed_setpoints,
+           "host_wake_p99_ms": round(float(np.percentile(host_late, 99)) * 1e3, 4) if host_late is not None else None,
+           "host_wake_max_ms": round(float(host_late.max()) * 1e3, 4) if host_late is not None else None,
+           "host_wake_fifo": host_fifo,
            "with_perception": args.with_perception, "perception": kind,
            "perception_fps": round(fps, 2) if fps is not None else None,
-           "cycles": count - first, "seconds": round(elapsed, 2), "sync_source": settings.bus.sync_source,
+           "with_planning": args.with_planning, "plans": plans,
+           "with_recording": args.with_recording, "frames_recorded": recorded,
+           "cycles": count - first, "seconds": round(elapsed, 2),
            "realtime_priority": settings.realtime_priority,
            "gil_switch_interval_ms": sys.getswitchinterval() * 1e3,
            "torch_threads": args.torch_threads if args.with_perception else None,

@@ -28,9 +28,8 @@ from app.cell.cycle import Arm, Cycle, CycleConfig, Tracks
 from app.cell.traybook import TrayBook
 from app.config import CellConfig
 from app.control.clock import Clock
-from app.control.loop import ControlLoop
 from app.control.settings import ControlSettings
-from app.control.valves import CanIoValves, GpioValves, Valves
+from app.control.valves import GpioValves
 from app.kinematics.model import ArmModel
 from app.perception import pipeline
 from app.perception.pipeline import Perceived, Pipeline
@@ -84,7 +83,9 @@ class Cell:
 
     def __init__(self, cfg: CellConfig, parts: Parts, detector, calib: Calibration, data_dir: Path,
                  sink: Sink | None = None) -> None:
-        from app.control.master import BootError, Master
+        from app.control.loop import ControlError
+        from app.control.master import BootError
+        from app.control.stream import open_stream
 
         self.cfg, self.parts, self.calib = cfg, parts, calib
         self.sink = sink or NullSink()
@@ -93,19 +94,15 @@ class Cell:
         self.model = ArmModel.from_config(cfg)
         self._stack = ExitStack()
         try:
-            self.master = Master(parts.bus, control, parts.clock)
-            with parts.booting():
-                try:
-                    self.master.boot()
-                except BootError as e:
-                    raise StartError(f"CAN: {e}") from None
-            self.valves: Valves
-            if control.valves.backend == "canopen":
-                self.valves = CanIoValves(self.master, control.valves.io, round(control.valves.refresh * 1e9))
-            else:
-                self.valves = GpioValves(control.valves.io)
-                self._stack.callback(self.valves.close)
-            self.loop = ControlLoop(control, self.master, self.valves, parts.clock)
+            try:
+                self.master, self.loop = open_stream(control, parts.bus, parts.clock, parts.booting)
+            except BootError as e:
+                raise StartError(f"CAN: {e}") from None
+            except ControlError as e:
+                raise StartError(f"control: {e}") from None
+            valves = getattr(self.loop, "valves", None)
+            if isinstance(valves, GpioValves):
+                self._stack.callback(valves.close)
             # Closing the loop disables the drives and ends its thread, before the valves and the bus go.
             self._stack.callback(self.loop.close)
             self.arm = LoopArm(self.loop)

@@ -13,6 +13,8 @@ import can
 
 CAN_FRAME = struct.Struct("=IB3x8s")  # can_id (with the EFF/RTR/ERR flags), dlc, padding, data
 CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux's value; Python names it from 3.13 on some builds
+TIMESPEC = struct.Struct("=qq")
 
 
 def pack(msg: can.Message) -> bytes:
@@ -35,11 +37,16 @@ def unpack(data: bytes, timestamp: float) -> can.Message:
 
 
 class FdBus(can.BusABC):
-    """Frames over a connected datagram or seqpacket socket (one frame per datagram)."""
+    """Frames over a connected datagram or seqpacket socket (one frame per datagram). With `kernel_stamps`,
+    a received frame's timestamp is the kernel's (SO_TIMESTAMPNS, wall clock): when it arrived, not when this
+    process got round to reading it."""
 
-    def __init__(self, sock: socket.socket, channel: str = "fd", **kwargs) -> None:
+    def __init__(self, sock: socket.socket, channel: str = "fd", kernel_stamps: bool = False, **kwargs) -> None:
         self.sock = sock
         self.sock.setblocking(False)
+        self.kernel_stamps = kernel_stamps
+        if kernel_stamps:
+            sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         self.channel_info = f"struct can_frame over fd {sock.fileno()} ({channel})"
         super().__init__(channel=channel, **kwargs)
 
@@ -53,21 +60,31 @@ class FdBus(can.BusABC):
         except OSError as e:
             raise can.CanOperationError(f"the wire is gone: {e}") from None
 
+    def _read(self) -> tuple[bytes, float]:
+        if not self.kernel_stamps:
+            return self.sock.recv(CAN_FRAME.size), time.time()
+        data, ancillary, _, _ = self.sock.recvmsg(CAN_FRAME.size, 64)
+        for level, kind, value in ancillary:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+                sec, nsec = TIMESPEC.unpack_from(value)
+                return data, sec + nsec * 1e-9
+        return data, time.time()
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         try:
-            data = self.sock.recv(CAN_FRAME.size)
+            data, stamp = self._read()
         except BlockingIOError:
             if timeout == 0.0 or not select.select([self.sock], [], [], timeout)[0]:
                 return None, False
             try:
-                data = self.sock.recv(CAN_FRAME.size)
+                data, stamp = self._read()
             except BlockingIOError:
                 return None, False
         except OSError:
             return None, False
         if not data:  # the other end closed
             return None, False
-        return unpack(data, time.time()), False
+        return unpack(data, stamp), False
 
     def shutdown(self) -> None:
         super().shutdown()

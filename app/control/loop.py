@@ -124,6 +124,8 @@ def boost(who: str, nice: int = BOOST_NICE) -> bool:
 
 
 class ControlLoop:
+    rt_core = "python"
+
     def __init__(self, settings: ControlSettings, master: Master, valves: Valves, clock: Clock,
                  timing_capacity: int = 1 << 16) -> None:
         self.settings, self.master, self.valves, self.clock = settings, master, valves, clock
@@ -172,6 +174,8 @@ class ControlLoop:
             raise ControlError("the control loop is already running")
         sys.setswitchinterval(self.settings.gil_switch_interval)
         gc.freeze()
+        log.info("control: the setpoint stream runs as a Python thread (control.rt_core = %r)",
+                 self.settings.rt_core)
         self._thread = threading.Thread(target=self._run, name="control", daemon=True)
         self._thread.start()
 
@@ -193,12 +197,18 @@ class ControlLoop:
         self._commands.put(("stop", reason))
 
     def reset(self) -> None:
-        """Clear a latched fault and re-enable; a cause still present latches again at once."""
+        """Start every node again (NMT), clear a latched fault and re-enable; a cause still present latches
+        again at once."""
         self._commands.put(("reset",))
 
     @property
     def status(self) -> Status:
         return self._status
+
+    @property
+    def running(self) -> bool:
+        """The control thread is started and not yet closed."""
+        return self._thread is not None
 
     def step(self) -> None:
         """One cycle now, in the caller's thread: for lockstep simulation on a ManualClock, never beside start()."""
@@ -314,13 +324,17 @@ class ControlLoop:
             elif what == "stop":
                 self._latch(FaultKind.STOP_REQUEST, cmd[1], now)
             elif what == "enable" and self.mode is Mode.DISABLED:
-                self._start_enabling(now)
-            elif what == "reset" and self.mode is Mode.FAULTED:
+                if self.fault is None:
+                    self._start_enabling(now)
+                else:
+                    log.warning("control: enable refused: %s is latched (reset)", self.fault)
+            elif what == "reset" and (self.mode is Mode.FAULTED or (self.mode is Mode.DISABLED and self.fault)):
                 log.info("control: reset of %s", self.fault)
                 self.fault, self._also = None, set()
                 self.master.bus_error = None
                 self.master.emcy.clear()
                 self._misses.clear()
+                self.master.restart(now)
                 self._start_enabling(now)
             elif what == "disable":
                 self._disable()
@@ -383,9 +397,12 @@ class ControlLoop:
             self._latch(FaultKind.MISSED_DEADLINES, f"{len(self._misses)} cycles late within "
                         f"{s.missed_deadline_window} cycles", now)
         for e in m.emcy:
-            if e.code & 0xFF00:
+            if e.code & 0xFF00 and not (e.register == 0 and e.code in s.bus.emcy_warnings):
                 self._latch(FaultKind.EMCY, f"node {e.node}: EMCY 0x{e.code:04X} {e.description} "
                             f"(error register 0x{e.register:02X})", now)
+            elif e.code & 0xFF00:
+                log.warning("control: node %d: EMCY 0x%04X %s (a warning by bus.emcy_warnings)", e.node, e.code,
+                            e.description)
             else:
                 log.info("control: node %d: EMCY error reset", e.node)
         m.emcy.clear()

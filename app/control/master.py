@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import struct
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -66,6 +67,9 @@ IO_ERROR_MODE, IO_ERROR_VALUE = 0x6206, 0x6207  # per output bit: take the error
 IO_RPDO = Pdo(((IO_OUTPUTS, 1, 8),), struct.Struct("<B"))
 IO_TPDO = Pdo(((IO_INPUTS, 1, 8),), struct.Struct("<B"))
 SYNCHRONOUS, EVENT_DRIVEN = 1, 255  # PDO transmission types: every SYNC / on change (outputs act at once)
+COB_INVALID, COB_NO_RTR = 0x8000_0000, 0x4000_0000  # PDO COB-ID bits 31 (not valid) and 30 (no RTR allowed)
+ABSENT = (0x0602_0000, 0x0609_0011)  # SDO aborts: no such object, no such sub-index
+MODE_TIMEOUT = 0.5  # s: a drive may show a new mode of operation (0x6061) some ms after the write (0x6060)
 
 
 @dataclass(frozen=True)
@@ -195,6 +199,20 @@ class Master:
         except (canopen.SdoAbortedError, canopen.SdoCommunicationError) as e:
             raise BootError(f"node {node.id}: writing 0x{index:04X}:{sub}: {e}") from None
 
+    def _present(self, node: canopen.RemoteNode, index: int, sub: int) -> int | None:
+        """A 32-bit object's value, or None where the node has no such object (a drive with fewer PDOs)."""
+        try:
+            data = node.sdo.upload(index, sub)
+        except canopen.SdoAbortedError as e:
+            if e.code in ABSENT:
+                return None
+            raise BootError(f"node {node.id}: reading 0x{index:04X}:{sub}: {e}") from None
+        except canopen.SdoCommunicationError as e:
+            raise BootError(f"node {node.id}: reading 0x{index:04X}:{sub}: {e}") from None
+        if len(data) < 4:
+            raise BootError(f"node {node.id}: 0x{index:04X}:{sub} has {len(data)} bytes, expected 4")
+        return struct.unpack("<L", data[:4])[0]
+
     def _read(self, node: canopen.RemoteNode, index: int, sub: int, size: int) -> bytes:
         try:
             data = node.sdo.upload(index, sub)
@@ -215,9 +233,15 @@ class Master:
         self._write(node, 0x1016, 1, _u32((s.master_node << 16) | round(s.heartbeat_timeout * 1000)))
 
     def _pdo(self, node: canopen.RemoteNode, comm: int, cob_id: int, pdo: Pdo, transmission: int) -> None:
-        """CiA 301's order: invalidate, set type, clear the map, write entries and count, validate."""
+        """CiA 301's order: invalidate, set type, clear the map, write entries and count, validate. A TPDO's
+        bit 30 (RTR) stays as the drive has it: drives refuse a COB-ID that asks them to answer RTRs."""
         mapping = comm + 0x200
-        self._write(node, comm, 1, _u32(cob_id | 0x8000_0000))
+        if comm >= 0x1800:
+            current = self._present(node, comm, 1)
+            if current is None:
+                raise BootError(f"node {node.id}: has no PDO 0x{comm:04X}")
+            cob_id |= current & COB_NO_RTR
+        self._write(node, comm, 1, _u32(cob_id | COB_INVALID))
         self._write(node, comm, 2, _u8(transmission))
         self._write(node, mapping, 0, _u8(0))
         for k, (index, sub, bits) in enumerate(pdo.entries, start=1):
@@ -226,10 +250,13 @@ class Master:
         self._write(node, comm, 1, _u32(cob_id))
 
     def _only_pdo1(self, node: canopen.RemoteNode, rpdo: Pdo, tpdo: Pdo, rx_type: int) -> None:
-        # Reset communication leaves the device's default PDOs on; any but ours would be load or confusion.
+        # Reset communication leaves the device's default PDOs on; any but ours would be load or confusion. A
+        # PDO the node does not have is absent, not an error.
         for k in (1, 2, 3):
-            self._write(node, 0x1400 + k, 1, _u32(0x8000_0000 | (0x200 + 0x100 * k + node.id)))
-            self._write(node, 0x1800 + k, 1, _u32(0x8000_0000 | (0x180 + 0x100 * k + node.id)))
+            for comm in (0x1400 + k, 0x1800 + k):
+                current = self._present(node, comm, 1)
+                if current is not None and not current & COB_INVALID:
+                    self._write(node, comm, 1, _u32(current | COB_INVALID))
         self._pdo(node, 0x1400, 0x200 + node.id, rpdo, rx_type)
         self._pdo(node, 0x1800, 0x180 + node.id, tpdo, SYNCHRONOUS)
 
@@ -268,9 +295,15 @@ class Master:
         self._write(node, cia402.ABORT_CONNECTION, 0, _i16(cia402.ABORT_QUICK_STOP))
         self._write(node, cia402.QUICK_STOP_OPTION, 0, _i16(cia402.QUICK_STOP_HOLD))
         self._write(node, cia402.MODES_OF_OPERATION, 0, _i8(cia402.MODE_CSP))
-        mode = struct.unpack("<b", self._read(node, cia402.MODES_DISPLAY, 0, 1))[0]
-        if mode != cia402.MODE_CSP:
-            raise BootError(f"node {node.id}: mode {mode} after asking for cyclic synchronous position (8)")
+        end = time.monotonic() + MODE_TIMEOUT
+        while True:  # the display follows the write when the drive has switched, which may take some ms
+            mode = struct.unpack("<b", self._read(node, cia402.MODES_DISPLAY, 0, 1))[0]
+            if mode == cia402.MODE_CSP:
+                break
+            if time.monotonic() > end:
+                raise BootError(f"node {node.id}: mode {mode} {MODE_TIMEOUT} s after asking for cyclic "
+                                "synchronous position (8)")
+            time.sleep(0.002)
         self._drive_limits(node, joint)
 
     def _drive_limits(self, node: canopen.RemoteNode, joint: int) -> None:
@@ -371,6 +404,16 @@ class Master:
             return False
         self.bits += frame_bits(msg.dlc)
         return True
+
+    def restart(self, now: int) -> None:
+        """NMT start to every node (one whose communication was reset is pre-operational until told), and
+        their heartbeats and feedback counted from now: each node's next frames tell where it is."""
+        self._send(can.Message(arbitration_id=0x000, data=bytes([NMT_START, 0]), is_extended_id=False))
+        for node_id in self.nodes:
+            self.nmt_state[node_id] = NMT_OPERATIONAL
+            self.heartbeat_ns[node_id] = now
+        self.feedback_age = [0] * len(self.feedback_age)
+        self.inputs_age = 0
 
     def send_setpoints(self, controlwords: list[int], targets: list[int]) -> bool:
         """One RPDO per drive: controlword and target position (counts); latched by the drives at SYNC."""

@@ -13,6 +13,7 @@ import numpy as np
 from app.config import CellConfig, ConfigError, Reader
 
 SYNC_SOURCES = ("auto", "loop", "periodic")
+RT_CORES = ("auto", "c", "python")
 VALVE_BACKENDS = ("canopen", "gpio")
 INT32 = 2**31
 
@@ -79,6 +80,7 @@ class BusSettings:
     nodes: tuple[int, ...]  # drive of joint 1..6
     scale: JointScale
     eds: tuple[str, ...] | None  # one EDS per drive, checked against what we configure
+    emcy_warnings: tuple[int, ...] = ()  # EMCY codes that are warnings (logged, not latched) with register 0
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,7 @@ class ControlSettings:
     enable_timeout: float  # s for every drive to reach Operation Enabled
     realtime_priority: int  # SCHED_FIFO priority of the control thread; 0 = leave the scheduler alone
     gil_switch_interval: float  # s: sys.setswitchinterval for the whole process while the loop runs
+    rt_core: str = "auto"  # the setpoint stream: "c" (app.control.rtcore), "python" (app.control.loop), "auto"
 
     @property
     def period(self) -> float:
@@ -156,6 +159,7 @@ class ControlSettings:
             enable_timeout=c.number("enable_timeout", positive=True),
             realtime_priority=c.integer("realtime_priority", minimum=0),
             gil_switch_interval=c.number("gil_switch_interval", positive=True),
+            rt_core=_choice(c, "rt_core", RT_CORES),
         )
 
 
@@ -202,7 +206,16 @@ def _bus(r: Reader) -> BusSettings:
         nodes=nodes,
         scale=JointScale(tuple(float(x) for x in counts), tuple(int(x) for x in offsets)),
         eds=eds,
+        emcy_warnings=_emcy_codes(r, "emcy_warnings") if r.has("emcy_warnings") else (),
     )
+
+
+def _emcy_codes(r: Reader, key: str) -> tuple[int, ...]:
+    v = r.table[key]
+    if not (isinstance(v, list) and len(v) <= 32
+            and all(isinstance(x, int) and not isinstance(x, bool) and 0x1000 <= x <= 0xFFFF for x in v)):
+        raise ConfigError(r.path, f"{r.prefix}{key}", "a list of at most 32 EMCY error codes (0x1000..0xFFFF)", v)
+    return tuple(v)
 
 
 def _io_map(r: Reader, read: Callable[[Reader, str], int]) -> IoMap:

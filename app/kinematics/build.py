@@ -1,7 +1,9 @@
 """python -m app.kinematics.build: compile the C kernels into extension modules beside their sources.
 
 - app/kinematics/_ikc.c: the single-pose IK (ik.solve);
-- app/planning/_plan353c.c: the 3-5-3 joint scale, TCP peak and swarm fitness (poly353, pso).
+- app/planning/_plan353c.c: the 3-5-3 joint scale, TCP peak and swarm fitness (poly353, pso);
+- app/control/_rtcore.c: the real-time core of the setpoint stream (app.control.rtcore), a plain shared
+  library loaded through ctypes: its thread never touches Python.
 
 Uses the system C compiler ($CC, else the one Python was built with, else cc or gcc) and Python's own
 headers; no setuptools. Without a compiler it says so and exits 1: the pure Python paths then run. Each
@@ -28,19 +30,22 @@ class Kernel:
     source: Path
     digest_macro: str  # the C macro that receives the source's SHA-256
     flags: tuple[str, ...] = ()  # after FLAGS
+    library: bool = False  # a plain shared library for ctypes, not an extension module
 
     @property
     def name(self) -> str:
         return self.source.stem
 
     def target(self) -> Path:
-        return self.source.with_name(self.name + sysconfig.get_config_var("EXT_SUFFIX"))
+        suffix = ".so" if self.library else sysconfig.get_config_var("EXT_SUFFIX")
+        return self.source.with_name(self.name + suffix)
 
 
 KERNELS = (
     Kernel(_APP / "kinematics" / "_ikc.c", "IKC_SOURCE_SHA256"),
     # -O3: the planning kernel's loops over joints and samples unrolled (no change to any result).
     Kernel(_APP / "planning" / "_plan353c.c", "PLAN353C_SOURCE_SHA256", ("-O3",)),
+    Kernel(_APP / "control" / "_rtcore.c", "RTCORE_SOURCE_SHA256", ("-pthread", "-Wall", "-Wextra"), library=True),
 )
 SOURCE = KERNELS[0].source  # the IK kernel's, as before there were two
 # -ffp-contract=off: no fused multiply-add, which would round a·b + c once where Python rounds twice.
@@ -71,7 +76,9 @@ def build(cc: list[str], kernel: Kernel) -> bool:
     cmd = [*cc, *FLAGS, *kernel.flags, f'-D{kernel.digest_macro}="{digest}"']
     if sys.platform == "darwin":
         cmd += ["-undefined", "dynamic_lookup"]
-    cmd += [f"-I{sysconfig.get_paths()['include']}", str(kernel.source), "-o", str(tmp), "-lm"]
+    if not kernel.library:
+        cmd.append(f"-I{sysconfig.get_paths()['include']}")
+    cmd += [str(kernel.source), "-o", str(tmp), "-lm"]
     print(shlex.join(cmd))
     done = subprocess.run(cmd)
     if done.returncode != 0:
@@ -88,7 +95,7 @@ def main() -> int:
     cc = find_compiler()
     if cc is None:
         print("app.kinematics.build: no C compiler found ($CC, sysconfig CC, cc, gcc); "
-              "ik.solve and the 3-5-3 planning stay pure Python", file=sys.stderr)
+              "ik.solve and the 3-5-3 planning stay pure Python, the setpoint stream the Python loop", file=sys.stderr)
         return 1
     ok = [build(cc, k) for k in KERNELS]  # every kernel, even after one fails
     return 0 if all(ok) else 1

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from app import calibration, config
 from app.cell.cycle import CycleConfig
+from app.control import rtcore
 from app.control.settings import ControlSettings
 from app.record.recorder import RecordingSettings
 from app.service import settings as service_settings
@@ -24,6 +25,7 @@ def check(path: Path | str) -> str:
     svc = service_settings.from_config(cfg)  # service, camera
     cycle = CycleConfig.from_config(cfg)  # motion
     RecordingSettings.from_config(cfg)  # recording
+    stream = _stream(cfg.path, control)
     calibration.load_camera(svc.camera_calibration)
     calibration.load_handeye(svc.handeye)
     for name in cfg.tables:
@@ -31,5 +33,17 @@ def check(path: Path | str) -> str:
             print(f"{path}: section [{name}] is read by no part of the cell (a typo?)", file=sys.stderr)
     b = control.bus
     return (f"{path}: ok: mode {svc.mode}; planner {cycle.method}; bus {b.interface} {b.channel} at {b.bitrate} bit/s, "
-            f"SYNC {b.period * 1e3:g} ms; valves {control.valves.backend}; socket {svc.socket}; "
+            f"SYNC {b.period * 1e3:g} ms; stream {stream}; valves {control.valves.backend}; socket {svc.socket}; "
             f"data {svc.data_dir}")
+
+
+def _stream(path: Path | str, control: ControlSettings) -> str:
+    """Which setpoint stream will run; ConfigError where control.rt_core = "c" cannot."""
+    why = rtcore.why_not()
+    if why is None and control.valves.backend != "canopen":
+        why = 'the valves are on GPIO (the core drives them on the bus only: valves.backend = "canopen")'
+    if control.rt_core == "c" and why is not None:
+        raise config.ConfigError(path, "control.rt_core", f'"python" or "auto" ({why})', "c")
+    if control.rt_core == "python" or why is not None:
+        return "python loop" + (f" ({why})" if control.rt_core == "auto" else "")
+    return "real-time core"

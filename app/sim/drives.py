@@ -9,18 +9,20 @@ ramp (0x6085), the consumer of the master's heartbeat with the 0x6007 / 0x6206 r
 and EMCY), their object dictionaries in `app.sim.od`, the wire in `app.sim.wire`.
 
 One thread runs all the nodes: it takes every frame off the wire and checks the timers between frames. The
-master gets its own end of the wire (`master_bus`), through which bus-off and stalls are injected.
+wire is a socket pair carrying struct can_frame; the master gets its own end (`master_bus`, or its
+descriptor for the real-time core).
 """
 
 from __future__ import annotations
 
 import contextlib
-import itertools
 import logging
+import multiprocessing
 import queue
 import socket
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
@@ -29,23 +31,21 @@ import canopen
 import numpy as np
 
 from app.control.clock import Clock, ManualClock, MonotonicClock
-from app.control.loop import ControlLoop, Status, realtime
+from app.control.fdbus import FdBus, pair
+from app.control.loop import Status, realtime
 from app.control.master import Master
 from app.control.settings import ControlSettings
-from app.control.valves import CanIoValves
+from app.control.stream import Loop, open_stream
 from app.sim.nodes import EMCY_HEARTBEAT, SYNC_WATCHDOG, SimDrive, SimIoNode, SimNode
 from app.sim.od import drive_od
-from app.sim.wire import MasterWire, NodeFdWire, NodeSide, NodeWire
+from app.sim.wire import MasterFdWire, NodeFdWire
 
 log = logging.getLogger(__name__)
 
 __all__ = ["SYNC_WATCHDOG", "SimRig", "SimulatedDrives", "control_on_sim", "drive_od"]
 
-_channels = itertools.count()
-
-
 class SimulatedDrives:
-    """Six simulated drives and the I/O node on a fresh virtual channel, run by one thread.
+    """Six simulated drives and the I/O node on a fresh socket pair, run by one thread.
 
     Hand `master_bus` to app.control.master.Master. Fault injections act from the simulation thread at its
     next wake-up; heal() undoes them all (a faulted drive then still needs the master's fault reset).
@@ -53,27 +53,26 @@ class SimulatedDrives:
 
     def __init__(self, settings: ControlSettings, q0: np.ndarray, clock: Clock, lag: float = 0.002,
                  history: int = 1 << 15, realtime_priority: int = 0, sync_watchdog: float = SYNC_WATCHDOG,
-                 wire: socket.socket | None = None) -> None:
+                 wire: socket.socket | None = None, kernel_stamps: bool = False) -> None:
         """clock: the cell's one clock (a ManualClock for lockstep with step()); lag: the position loop's time
         constant (s); realtime_priority: SCHED_FIFO for the simulation thread, so the drives keep time as
         hardware would on a machine whose cores other processes share (0: normal priority); sync_watchdog:
         periods without SYNC before an enabled drive gives the master up; wire: a socket to the master in another
-        process (app.control.fdbus), else a fresh virtual channel whose master end is `master_bus`."""
+        process (app.control.fdbus), else one end of a fresh socket pair whose other is `master_bus`."""
         self.clock = clock
         self.realtime_priority = realtime_priority
         b = settings.bus
-        self.master_bus: MasterWire | None = None
+        self.master_bus: MasterFdWire | None = None
         if wire is None:
-            channel = f"sim-cell-{next(_channels)}"
-            self.master_bus = MasterWire(channel, clock)
-            self.wire: NodeSide = NodeWire(channel, clock)
-        else:
-            self.wire = NodeFdWire(wire, clock)
+            ours, wire = pair()
+            self.master_bus = MasterFdWire(ours, clock)
+        self.wire = NodeFdWire(wire, clock, kernel_stamps)
         self.network = canopen.Network(self.wire)
         counts = b.scale.to_counts(q0)
+        # The wrist's drive has two PDOs a direction, as a smaller servo may: the master must not count on four.
         self.drives = [SimDrive(n, self.network, b.master_node, float(c), lag,
                                 max_speed=2.0 * settings.limits.velocity[j] * b.scale.counts_per_rad[j],
-                                history=history, sync_watchdog=sync_watchdog)
+                                history=history, sync_watchdog=sync_watchdog, pdos=2 if j == 5 else 4)
                        for j, (n, c) in enumerate(zip(b.nodes, counts, strict=True))]
         v = settings.valves
         self.io = SimIoNode(v.node, self.network, b.master_node, v.io.gripper, v.io.gripper_closed,
@@ -81,6 +80,12 @@ class SimulatedDrives:
         self.nodes: list[SimNode] = [*self.drives, *([self.io] if self.io is not None else [])]
         self.by_id = {n.id: n for n in self.nodes}
         self.master_node = b.master_node
+        # What a bus analyser on the drives' side would show: every SYNC's arrival (the wire's timestamp, the
+        # kernel's where the wire has kernel_stamps), and SYNCs before which a drive had no RPDO since the last.
+        self.sync_stamps: deque[float] = deque(maxlen=1 << 16)
+        self.missed_setpoints = 0
+        self._rpdos = frozenset(0x200 + n for n in b.nodes)
+        self._fresh: set[int] = set()
         self._actions: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
         # Called on the simulation thread after each wake-up's frames: a plant's world answering the outputs.
         self.after_frames: Callable[[], None] | None = None
@@ -144,6 +149,15 @@ class SimulatedDrives:
 
     def _on_frame(self, msg: can.Message, now: int) -> None:
         cob, data = msg.arbitration_id, bytes(msg.data)
+        if self.wire.bus_off:
+            return
+        if cob == 0x080:
+            if self.sync_stamps and len(self._fresh) < len(self._rpdos):
+                self.missed_setpoints += 1
+            self.sync_stamps.append(msg.timestamp)
+            self._fresh.clear()
+        elif cob in self._rpdos:
+            self._fresh.add(cob)
         cut = self.wire.cut
         if cob == 0x000 and len(data) == 2:
             for n in self.nodes:
@@ -185,9 +199,13 @@ class SimulatedDrives:
         """Drive of `joint` (0-based) faults (default: overcurrent); with or without its EMCY."""
         self._do(lambda: self.drives[joint].fault(code, emcy))
 
-    def emcy(self, joint: int, code: int = 0x4210) -> None:
-        """The drive sends an EMCY (default: temperature) and stays enabled."""
-        self._do(lambda: self.drives[joint].node.emcy.send(code, 0x08))
+    def emcy(self, joint: int, code: int = 0x4210, register: int = 0x08) -> None:
+        """The drive sends an EMCY (default: temperature, error register: temperature) and stays enabled."""
+        self._do(lambda: self.drives[joint].node.emcy.send(code, register))
+
+    def nmt(self, joint: int, command: int) -> None:
+        """The drive takes an NMT command of its own (0x80: into pre-operational, as after a glitch)."""
+        self._do(lambda: self.drives[joint].on_nmt(command))
 
     def stop_heartbeat(self, joint: int) -> None:
         self._do(self.drives[joint].stop_heartbeat)
@@ -207,10 +225,11 @@ class SimulatedDrives:
         self._do(lambda: setattr(self.drives[joint], "blocked", True))
 
     def bus_off(self) -> None:
-        self.master_bus.bus_off = True
+        """The master's controller goes bus-off: one error frame to it, then nothing passes."""
+        self._do(self.wire.go_bus_off)
 
     def stall_master(self, seconds: float) -> None:
-        """Every cycle's first frame (J1's RPDO) leaves `seconds` late: a stalled loop or driver."""
+        """Every cycle's first frame (J1's RPDO) leaves `seconds` late: a stalled Python loop or driver."""
         self.master_bus.stall_cob = 0x200 + self.drives[0].id
         self.master_bus.stall_ns = round(seconds * 1e9)
 
@@ -222,10 +241,10 @@ class SimulatedDrives:
     def heal(self) -> None:
         """Undo every injected fault."""
         if self.master_bus is not None:
-            self.master_bus.bus_off = False
             self.master_bus.stall_ns = 0
 
         def undo() -> None:
+            self.wire.bus_off = False
             self.wire.cut.clear()
             for d in self.drives:
                 if d.blocked:
@@ -249,10 +268,23 @@ class SimRig:
     settings: ControlSettings
     sim: SimulatedDrives
     master: Master
-    valves: CanIoValves
-    loop: ControlLoop
+    loop: Loop
     clock: Clock
     lockstep: bool
+
+    def stall_master(self, seconds: float) -> None:
+        """Every cycle's frames leave `seconds` late: the stream itself stalled."""
+        inject = getattr(self.loop, "inject_stall", None)
+        if inject is not None:
+            inject(seconds)
+        else:
+            self.sim.stall_master(seconds)
+
+    def heal(self) -> None:
+        self.sim.heal()
+        inject = getattr(self.loop, "inject_stall", None)
+        if inject is not None:
+            inject(0.0)
 
     def step(self, cycles: int = 1) -> None:
         period = self.loop.period_ns
@@ -288,29 +320,25 @@ class SimRig:
 
 def control_on_sim(settings: ControlSettings, q0: np.ndarray, lockstep: bool = False, lag: float = 0.002,
                    sync_watchdog: float = SYNC_WATCHDOG) -> SimRig:
-    """Simulated drives at q0 (rad), the master booted on them, the control loop ready (drives disabled):
-    started on its thread in real time, or in lockstep on a ManualClock, driven by SimRig.step()."""
+    """Simulated drives at q0 (rad), the master booted on them, the stream [control] rt_core chooses ready
+    (drives disabled): started on its thread in real time, or in lockstep on a ManualClock, driven by
+    SimRig.step()."""
     if settings.valves.backend != "canopen":
         raise ValueError("the simulated cell has its valves on a CiA 401 node: valves.backend = \"canopen\"")
     clock: Clock = ManualClock(1_000_000_000) if lockstep else MonotonicClock()
     sim = SimulatedDrives(settings, q0, clock, lag=lag, realtime_priority=0 if lockstep else
                           settings.realtime_priority, sync_watchdog=sync_watchdog)
-    master = Master(sim.master_bus, settings, clock)
     try:
-        if lockstep:
-            with pumped(sim, clock):
-                master.boot()
-        else:
+        if not lockstep:
             sim.start()
-            master.boot()
-        valves = CanIoValves(master, settings.valves.io, round(settings.valves.refresh * 1e9))
-        loop = ControlLoop(settings, master, valves, clock)
+        booting = (lambda: pumped(sim, clock)) if lockstep else contextlib.nullcontext
+        master, loop = open_stream(settings, sim.master_bus, clock, booting)
         if not lockstep:
             loop.start()
     except BaseException:
         sim.close()
         raise
-    return SimRig(settings, sim, master, valves, loop, clock, lockstep)
+    return SimRig(settings, sim, master, loop, clock, lockstep)
 
 
 @contextlib.contextmanager
@@ -332,3 +360,111 @@ def pumped(sim: SimulatedDrives, clock: ManualClock) -> Iterator[None]:
     finally:
         done.set()
         helper.join()
+
+
+class DrivesProcess:
+    """The simulated drives and I/O node in a process of their own, as a line's drives are hardware to the cell:
+    `bus` is the master's end of their wire (a socket pair carrying struct can_frame). Fault injections
+    (SimulatedDrives' methods), the drives' own records and their view of the SYNCs go over a pipe."""
+
+    def __init__(self, settings: ControlSettings, q0: np.ndarray, realtime_priority: int = 0,
+                 sync_watchdog: float = SYNC_WATCHDOG, kernel_stamps: bool = True) -> None:
+        ours, theirs = pair()
+        ctx = multiprocessing.get_context("spawn")  # never fork a process that holds torch's threads
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_drives_main, daemon=True, name="sim-drives",
+                                 args=(settings, q0, theirs, child, realtime_priority, sync_watchdog, kernel_stamps))
+        self._proc.start()
+        theirs.close()
+        child.close()
+        try:
+            if not self._conn.poll(60.0) or self._conn.recv() != ("ok", "ready"):
+                raise RuntimeError("the drives' process did not start")
+        except BaseException:
+            ours.close()
+            self._proc.kill()
+            raise
+        self.bus = FdBus(ours, channel="sim-drives-process")
+        self._closed = False
+
+    def call(self, *request: object, timeout: float = 10.0) -> object:
+        self._conn.send(request)
+        if not self._conn.poll(timeout):
+            raise TimeoutError(f"the drives' process did not answer {request[0]!r} within {timeout:g} s")
+        kind, value = self._conn.recv()
+        if kind == "error":
+            raise RuntimeError(f"the drives' process: {value}")
+        return value
+
+    def inject(self, fault: str, *args: object) -> None:
+        self.call("inject", fault, args)
+
+    def records(self, since_ns: int) -> list[tuple]:
+        """Per drive: DriveRecord.since(since_ns) (times on CLOCK_MONOTONIC, as the cell's clock)."""
+        return self.call("records", since_ns)
+
+    def syncs(self) -> tuple[np.ndarray, int]:
+        """Every SYNC's arrival (wall-clock s, the kernel's stamp) and the SYNCs that found a drive without
+        a fresh RPDO."""
+        return self.call("syncs")
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.call("close", timeout=5.0)
+        except (TimeoutError, RuntimeError, OSError, EOFError):
+            pass
+        self._proc.join(5.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(2.0)
+        self.bus.shutdown()
+        self._conn.close()
+
+
+def _drives_main(settings: ControlSettings, q0: np.ndarray, wire: socket.socket, conn, priority: int,
+                 sync_watchdog: float, kernel_stamps: bool) -> None:
+    import logging as logging_
+    import os
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    logging_.basicConfig(level=logging_.ERROR)
+    drives = SimulatedDrives(settings, q0, MonotonicClock(), realtime_priority=priority, sync_watchdog=sync_watchdog,
+                             wire=wire, kernel_stamps=kernel_stamps)
+    drives.start()
+    conn.send(("ok", "ready"))
+    parent = os.getppid()
+    try:
+        while True:
+            if not conn.poll(1.0):
+                if os.getppid() != parent:
+                    break
+                continue
+            try:
+                request = conn.recv()
+            except EOFError:
+                break
+            what = request[0]
+            try:
+                if what == "close":
+                    conn.send(("ok", None))
+                    break
+                if what == "inject":
+                    getattr(drives, request[1])(*request[2])
+                    reply = None
+                elif what == "records":
+                    reply = [d.log.since(request[1]) for d in drives.drives]
+                elif what == "syncs":
+                    reply = (np.array(drives.sync_stamps), drives.missed_setpoints)
+                elif what == "states":
+                    reply = ([d.state for d in drives.drives], drives.io.outputs if drives.io else None)
+                else:
+                    raise ValueError(f"unknown request {what!r}")
+                conn.send(("ok", reply))
+            except Exception as e:
+                conn.send(("error", f"{what}: {e}"))
+    finally:
+        drives.close()

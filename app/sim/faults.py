@@ -44,7 +44,7 @@ KINDS: dict[str, tuple[frozenset[FaultKind], Callable[[SimRig], None] | None]] =
     "heartbeat_lost": (frozenset({FaultKind.HEARTBEAT}), lambda r: r.sim.stop_heartbeat(1)),
     "lost_frames": (frozenset({FaultKind.FEEDBACK_LOST, FaultKind.HEARTBEAT}), lambda r: r.sim.lose_link(2)),
     "following_error": (frozenset({FaultKind.FOLLOWING_ERROR}), lambda r: r.sim.block(3)),
-    "missed_deadlines": (frozenset({FaultKind.MISSED_DEADLINES}), lambda r: r.sim.stall_master(0.0025)),
+    "missed_deadlines": (frozenset({FaultKind.MISSED_DEADLINES}), lambda r: r.stall_master(0.0025)),
     "bus_off": (frozenset({FaultKind.BUS_OFF}), lambda r: r.sim.bus_off()),
     "invalid_setpoint": (frozenset({FaultKind.INVALID_SETPOINT}), None),
     "estop": (frozenset({FaultKind.ESTOP}), lambda r: r.sim.press_estop()),
@@ -80,23 +80,23 @@ def cruise_move(q0: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray, 
     return JointTrajectory(tuple(pieces))
 
 
-def _demands(rig: SimRig, since_ns: int) -> tuple[list[np.ndarray], list[np.ndarray], list[list]]:
-    """Per drive: step times (ns), demand (rad), states; from the drives' own records."""
-    scale = rig.settings.bus.scale
+def _demands(settings: ControlSettings, records: list[tuple]) -> tuple[list[np.ndarray], list[np.ndarray], list[list]]:
+    """Per drive: step times (ns), demand (rad), states; from the drives' own records (DriveRecord.since)."""
+    scale = settings.bus.scale
     t, d, states = [], [], []
-    for j, drive in enumerate(rig.sim.drives):
-        tj, sj, dj, _ = drive.log.since(since_ns)
+    for j, (tj, sj, dj, _) in enumerate(records):
         t.append(tj)
         d.append((dj - scale.offset_counts[j]) / scale.counts_per_rad[j])
         states.append(sj)
     return t, d, states
 
 
-def analyse(rig: SimRig, since_ns: int, detect_ns: int) -> dict:
-    """periods_to_stop, max_setpoint_step_rad, max_step_ratio, max_accel_ratio, at_rest from the drives."""
-    s: ControlSettings = rig.settings
+def analyse(settings: ControlSettings, records: list[tuple], detect_ns: int) -> dict:
+    """periods_to_stop, max_setpoint_step_rad, max_step_ratio, max_accel_ratio, at_rest from the drives' records
+    since before the move (one DriveRecord.since per drive)."""
+    s = settings
     dt = s.period
-    t, d, states = _demands(rig, since_ns)
+    t, d, states = _demands(settings, records)
     periods, step_max, step_ratio, accel_ratio, rest = [], 0.0, 0.0, 0.0, True
     for j in range(6):
         steps = np.diff(d[j])
@@ -154,10 +154,11 @@ def run_kind(rig: SimRig, kind: str, sign: float = 1.0) -> dict:
     before = [d.demand for d in sim.drives]
     rig.advance(0.1)
     still = all(abs(d.demand - b) < 1.0 for d, b in zip(sim.drives, before, strict=True))
-    out = analyse(rig, since, fault.time_ns if fault is not None else rig.clock.now_ns())
+    records = [drive.log.since(since) for drive in sim.drives]
+    out = analyse(s, records, fault.time_ns if fault is not None else rig.clock.now_ns())
     outputs = sim.io.outputs
     valves_safe = bool(outputs >> io.gripper & 1) and not outputs >> io.cylinder & 1 and not outputs >> io.belt & 1
-    sim.heal()
+    rig.heal()
     rig.advance(0.1)
     loop.reset()
     try:

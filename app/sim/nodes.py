@@ -23,6 +23,8 @@ from app.sim.od import drive_od, io_od
 log = logging.getLogger(__name__)
 
 ABORT_NOT_MAPPABLE = 0x06040041
+ABORT_VALUE_RANGE = 0x06090030
+MODE_SWITCH_NS = 5_000_000  # a drive shows a new mode of operation (0x6061) this long after the write (0x6060)
 EMCY_HEARTBEAT = 0x8130  # CiA 301: life guard or heartbeat error
 EMCY_SYNC_LOST = 0x8100  # communication, generic: no SYNC within SYNC_WATCHDOG periods
 SYNC_WATCHDOG = 2  # periods (0x1006) without SYNC before an enabled drive gives the master up
@@ -74,6 +76,8 @@ class SimNode(abc.ABC):
         return var.decode_raw(self.node.get_data(index, sub))
 
     def _check_mapping(self, index: int, subindex: int, od: cod.ODVariable, data: bytes) -> None:
+        if 0x1800 <= index < 0x1A00 and subindex == 1 and not struct.unpack("<L", data)[0] & 0x4000_0000:
+            raise SdoAbortedError(ABORT_VALUE_RANGE)  # a TPDO that would answer RTRs: drives refuse it
         if (0x1600 <= index < 0x1800 or 0x1A00 <= index < 0x1C00) and subindex > 0:
             raw = struct.unpack("<L", data)[0]
             if raw:
@@ -82,6 +86,8 @@ class SimNode(abc.ABC):
                     raise SdoAbortedError(ABORT_NOT_MAPPABLE)
 
     def _mapped(self, comm: int) -> _Mapped | None:
+        if comm not in self.node.object_dictionary:
+            return None  # a PDO this node does not have
         cob = self.value(comm, 1)
         if cob & 0x8000_0000:
             return None
@@ -192,9 +198,12 @@ class SimDrive(SimNode):
     """A CiA 402 servo in cyclic synchronous position mode."""
 
     def __init__(self, node_id: int, network: canopen.Network, master_node: int, position: float, lag: float,
-                 max_speed: float, history: int, sync_watchdog: float) -> None:
-        super().__init__(node_id, drive_od(node_id), network, master_node)
+                 max_speed: float, history: int, sync_watchdog: float, pdos: int = 4) -> None:
+        super().__init__(node_id, drive_od(node_id, pdos), network, master_node)
         self.node.add_read_callback(self._read_live)
+        self.node.add_write_callback(self._on_mode_write)
+        self.now_ns = 0  # the drive's clock, as of its last timer run
+        self._mode_shown, self._mode_from_ns = 0, 0
         self.state = State.SWITCH_ON_DISABLED
         self.position = self.demand = position  # counts
         self.speed = 0.0  # demand velocity, counts/s
@@ -230,8 +239,10 @@ class SimDrive(SimNode):
             return self.statusword
         if index == cia402.POSITION_ACTUAL:
             return round(self.position)
-        if index == cia402.MODES_DISPLAY:
-            return self.value(cia402.MODES_OF_OPERATION)  # takes effect at once, not at NMT start
+        if index == cia402.MODES_DISPLAY:  # the switch takes some ms (it is made at once, not at NMT start)
+            if self.now_ns >= self._mode_from_ns:
+                self._mode_shown = self.value(cia402.MODES_OF_OPERATION)
+            return self._mode_shown
         if index == 0x603F:
             return self.error_code
         return None
@@ -315,9 +326,14 @@ class SimDrive(SimNode):
         self.send_tpdos(bus)
         self._step(now, self._apply_command())
 
+    def _on_mode_write(self, index: int, subindex: int, od: cod.ODVariable, data: bytes) -> None:
+        if index == cia402.MODES_OF_OPERATION:
+            self._mode_from_ns = self.now_ns + MODE_SWITCH_NS
+
     def free_run(self, now: int) -> None:
         """The drive's own clock: it gives the master up once sync_watchdog periods pass without SYNC, and
         with SYNC overdue by half a period it steps without one."""
+        self.now_ns = now
         if (self.state is State.OPERATION_ENABLED and self.last_sync_ns is not None
                 and now - self.last_sync_ns > self.sync_watchdog * self.period * 1e9):
             self.lose_master(EMCY_SYNC_LOST)

@@ -22,9 +22,11 @@ def _record(name: str, index: int, members: list[tuple[str, int, int, int, str]]
     return rec
 
 
-def _communication_od(node_id: int, device_type: int, rpdo1: list[int], tpdo1: list[int]) -> cod.ObjectDictionary:
+def _communication_od(node_id: int, device_type: int, rpdo1: list[int], tpdo1: list[int],
+                      pdos: int = 4) -> cod.ObjectDictionary:
     """What CiA 301 asks of every node, with default PDO 1s (`rpdo1`, `tpdo1`: mapping entries) the master
-    must replace: a drive as shipped does not talk CSP."""
+    must replace: a drive as shipped does not talk CSP. `pdos` of each direction (a drive may have fewer than
+    four); every TPDO's COB-ID has bit 30 set (no RTR), as real drives have it."""
     d = cod.ObjectDictionary()
     d.add_object(_var("Device type", 0x1000, 0, cod.UNSIGNED32, device_type, "ro"))
     d.add_object(_var("Error register", 0x1001, 0, cod.UNSIGNED8, 0, "ro"))
@@ -32,9 +34,9 @@ def _communication_od(node_id: int, device_type: int, rpdo1: list[int], tpdo1: l
     d.add_object(_record("Consumer heartbeat time", 0x1016, [("Number", 0, cod.UNSIGNED8, 1, "ro"),
                                                               ("Consumer 1", 1, cod.UNSIGNED32, 0, "rw")]))
     d.add_object(_var("Producer heartbeat time", 0x1017, 0, cod.UNSIGNED16))
-    for k in range(4):
+    for k in range(pdos):
         for comm, base, default_map in ((0x1400, 0x200, rpdo1), (0x1800, 0x180, tpdo1)):
-            cob = base + 0x100 * k + node_id + (0 if k == 0 else 0x8000_0000)
+            cob = base + 0x100 * k + node_id + (0 if k == 0 else 0x8000_0000) + (0x4000_0000 if comm == 0x1800 else 0)
             d.add_object(_record(f"PDO {comm + k:04X} communication", comm + k, [
                 ("Highest sub-index", 0, cod.UNSIGNED8, 2, "ro"), ("COB-ID", 1, cod.UNSIGNED32, cob, "rw"),
                 ("Transmission type", 2, cod.UNSIGNED8, 255, "rw")]))
@@ -46,10 +48,10 @@ def _communication_od(node_id: int, device_type: int, rpdo1: list[int], tpdo1: l
     return d
 
 
-def drive_od(node_id: int) -> cod.ObjectDictionary:
+def drive_od(node_id: int, pdos: int = 4) -> cod.ObjectDictionary:
     """The simulated drive's object dictionary (also exportable as its EDS with canopen.export_od)."""
     d = _communication_od(node_id, 0x0002_0000 | cia402.DEVICE_PROFILE,
-                          rpdo1=[0x6040_0010], tpdo1=[0x6041_0010])
+                          rpdo1=[0x6040_0010], tpdo1=[0x6041_0010], pdos=pdos)
     for name, index, dtype, access, mappable in (
             ("Error code", 0x603F, cod.UNSIGNED16, "ro", True),
             ("Abort connection option code", cia402.ABORT_CONNECTION, cod.INTEGER16, "rw", False),

@@ -1,6 +1,6 @@
-"""The simulated nodes' CAN wire: the nodes' end (a cut link, periodic frames sent from the simulation thread)
-on python-can's virtual bus or over a socket to the master in another process, and the master's end on the
-virtual bus (bus-off and stalls injected there)."""
+"""The simulated nodes' CAN wire, a socket carrying struct can_frame as a CAN_RAW socket does on the line: the
+nodes' end (a cut link, the bus gone off, periodic frames sent from the simulation thread) and the master's
+end (stalls injected there, for the Python loop; the real-time core has its own injection)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ from collections.abc import Callable
 
 import can
 from can.broadcastmanager import ModifiableCyclicTaskABC
-from can.interfaces.virtual import VirtualBus
 
 from app.control.clock import Clock
 from app.control.fdbus import FdBus
@@ -31,15 +30,23 @@ class TimedTask(ModifiableCyclicTaskABC):
 
 
 class NodeSide:
-    """The nodes' end of the wire: frames of a node whose link is cut never leave it; periodic frames are
-    sent by the simulation thread (service)."""
+    """The nodes' end of the wire: frames of a node whose link is cut never leave it; while the bus is off
+    (the master's controller off it) the master gets one bus-off error frame and nothing passes either way;
+    periodic frames are sent by the simulation thread (service)."""
 
     def _init_node_side(self, clock: Clock) -> None:
         self.clock = clock
         self.cut: set[int] = set()  # node-IDs
+        self.bus_off = False
         self._timed: list[TimedTask] = []
 
+    def go_bus_off(self) -> None:
+        self.bus_off = True
+        super().send(can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True, dlc=8, data=bytes(8)))
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.bus_off:
+            return
         if self.cut and (msg.arbitration_id & 0x7F) in self.cut and msg.arbitration_id > 0x80:
             return
         super().send(msg, timeout)
@@ -60,20 +67,12 @@ class NodeSide:
                 task.next_ns = max(task.next_ns + task.period_ns, now)
 
 
-class NodeWire(NodeSide, VirtualBus):
-    """On python-can's virtual bus, in the cell's process."""
-
-    def __init__(self, channel: str, clock: Clock) -> None:
-        VirtualBus.__init__(self, channel=channel)
-        self._init_node_side(clock)
-
-
 class NodeFdWire(NodeSide, FdBus):
     """Over a socket carrying struct can_frame, the master in another process. A frame the master is not there
     to take (its receive queue full) is lost, as on a bus, not the end of the nodes' thread."""
 
-    def __init__(self, sock: socket.socket, clock: Clock) -> None:
-        FdBus.__init__(self, sock, channel="sim-drives")
+    def __init__(self, sock: socket.socket, clock: Clock, kernel_stamps: bool = False) -> None:
+        FdBus.__init__(self, sock, channel="sim-drives", kernel_stamps=kernel_stamps)
         self._init_node_side(clock)
         self.lost = 0
 
@@ -84,33 +83,16 @@ class NodeFdWire(NodeSide, FdBus):
             self.lost += 1
 
 
-class MasterWire(VirtualBus):
-    """The master's end: goes bus-off (sends raise, one bus-off error frame, nothing received) or stalls the
-    first frame the loop sends each cycle (the RPDO of `stall_cob`)."""
+class MasterFdWire(FdBus):
+    """The master's end: stalls the first frame the loop sends each cycle (the RPDO of `stall_cob`)."""
 
-    def __init__(self, channel: str, clock: Clock) -> None:
-        super().__init__(channel=channel)
+    def __init__(self, sock: socket.socket, clock: Clock) -> None:
+        super().__init__(sock, channel="sim-master")
         self.clock = clock
-        self.bus_off = False
-        self._reported = False
         self.stall_ns = 0
         self.stall_cob = 0
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if self.bus_off:
-            raise can.CanOperationError("bus-off (simulated)")
         if self.stall_ns and msg.arbitration_id == self.stall_cob:
             self.clock.sleep_until(self.clock.now_ns() + self.stall_ns)
         super().send(msg, timeout)
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        if not self.bus_off:
-            self._reported = False
-            return super()._recv_internal(timeout)
-        while super()._recv_internal(0.0)[0] is not None:
-            pass
-        if not self._reported:
-            self._reported = True
-            return can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True, dlc=8,
-                               data=bytes(8)), False
-        return None, False
