@@ -273,7 +273,9 @@ def main(argv: list[str], config_path: str | None = None) -> int:
             except ControlError:
                 continue  # faulted since: the next round resets
             k += 1
-            loop.wait_for(lambda st: st.mode is not Mode.HOLDING, 1.0)
+            # Taken by the next cycle after play() returned (a move of no length is over in that cycle).
+            c0 = loop.status.cycle
+            loop.wait_for(lambda st, c0=c0: st.mode is not Mode.HOLDING or st.cycle > c0 + 1, 1.0)
         elapsed, wall1 = time.perf_counter() - t0, time.time()
         bits, count, missed = load.bits, loop.timing.count, loop.timing.missed
         fps = ((perception.done - frames0) / elapsed) if perception else None

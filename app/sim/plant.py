@@ -59,8 +59,9 @@ THREADED_SYNC_WATCHDOG = 25  # periods
 THREADED_HEARTBEAT_TIMEOUT = 0.2  # s
 THREADED_FEEDBACK_CYCLES = 25
 THREADED_FOLLOWING_ERROR = 0.15  # rad
-# SCHED_FIFO for the Python loop (where it runs) and the twin's drives where [control] asks for none, so that
-# a core other processes share does not hold them off (refused: a warning). The real-time core takes 80.
+# SCHED_FIFO for the twin's drives (and the Python loop, where it is the stream) where [control] asks for
+# none, so that a core other processes share does not hold them off (refused: a warning). The real-time core
+# keeps its own 80, above the drives.
 THREADED_PRIORITY = 50
 
 
@@ -81,14 +82,22 @@ def twin_control(cfg: CellConfig, threaded: bool) -> ControlSettings:
     control = ControlSettings.from_config(cfg)
     if not threaded:
         return control
+    from app.control import rtcore
+
+    python_loop = control.rt_core == "python" or rtcore.why_not() is not None
     return replace(control, deadline=THREADED_DEADLINE_SHARE * control.period,
-                   realtime_priority=control.realtime_priority or THREADED_PRIORITY,
+                   realtime_priority=control.realtime_priority or (THREADED_PRIORITY if python_loop else 0),
                    max_missed_deadlines=max(control.max_missed_deadlines,
                                             round(THREADED_MISSED_SHARE * control.missed_deadline_window)),
                    feedback_timeout=max(control.feedback_timeout, THREADED_FEEDBACK_CYCLES),
                    following_error=max(control.following_error, THREADED_FOLLOWING_ERROR),
                    bus=replace(control.bus, heartbeat_timeout=max(control.bus.heartbeat_timeout,
                                                                   THREADED_HEARTBEAT_TIMEOUT)))
+
+
+def drive_priority(control: ControlSettings) -> int:
+    """SCHED_FIFO of the threaded twin's drives: [control]'s, else THREADED_PRIORITY."""
+    return control.realtime_priority or THREADED_PRIORITY
 
 
 class WorldClock:
@@ -184,7 +193,7 @@ class TwinPlant:
         self.t = 0.0  # lockstep: the world's time, set by step()
         self.clock: Clock = MonotonicClock() if threaded else ManualClock(1_000_000_000)
         self.drives = SimulatedDrives(control, self.model.home, self.clock,
-                                      realtime_priority=control.realtime_priority if threaded else 0,
+                                      realtime_priority=drive_priority(control) if threaded else 0,
                                       sync_watchdog=THREADED_SYNC_WATCHDOG if threaded else SYNC_WATCHDOG,
                                       wire=wire)
         self.bus = self.drives.master_bus
@@ -440,7 +449,7 @@ def _plant_main(cfg: CellConfig, sc: SimConfig, wire: socket.socket, conn, shm_n
     # real-time throttling.
     control = twin_control(cfg, True)
     sys.setswitchinterval(control.gil_switch_interval)
-    realtime(max(1, control.realtime_priority - 10), "sim camera")
+    realtime(max(1, drive_priority(control) - 10), "sim camera")
     shm = shared_memory.SharedMemory(name=shm_name)
     plant = TwinPlant(cfg, sc, threaded=True, wire=wire)
     h, w = truth.CAMERA.height, truth.CAMERA.width
