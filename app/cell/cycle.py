@@ -264,12 +264,13 @@ class Cycle:
         self._now = now
         cause = self.arm.fault()
         if cause and self.state != FAULT:
-            self._state = FAULT
-            self.sink.state(now, FAULT, cause)
-            log.error("fault: %s", cause)
+            # The book first: whoever sees the fault (the operator's status, another thread) sees it right.
             if self._cur_cell is not None and self.phase in (Phase.APPROACH, Phase.CLOSING, Phase.TRANSFER):
                 # Nothing went into the tray yet: the cut end enters the medium only with the push.
                 self.book.release(self._cur_cell)
+            self._state = FAULT
+            self.sink.state(now, FAULT, cause)
+            log.error("fault: %s", cause)
             return
         if self.state in (IDLE, FAULT) or self.arm.busy():
             return
