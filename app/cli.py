@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import logging
 import math
+import os
 import sys
 from collections.abc import Sequence
 
@@ -45,7 +47,7 @@ def cmd_ik(args: argparse.Namespace) -> int:
     from app.kinematics import ik
 
     model = _model(args)
-    pose = transforms.make(args.pose[:3], args.pose[3:])
+    pose = transforms.make([args.x, args.y, args.z], [args.rx, args.ry, args.rz])
     current = np.array(args.current) if args.current else model.home
     try:
         sols = ik.solve(model, pose, args.frame, ref=current)
@@ -193,18 +195,31 @@ def cmd_run(args: argparse.Namespace) -> int:
     verdict = verify()
     if not verdict.ok:
         raise UsageError(f"app run: calibration refused: {'; '.join(verdict.reasons)}")
+    from app.cell.traybook import TrayBookError
+    from app.files import OutputError, check_writable, write_atomic
+
+    try:
+        if args.report:  # before the run, not after it
+            check_writable(args.report, "app run: --report")
+    except OutputError as e:
+        raise UsageError(str(e)) from None
     detector = open_detector(args.weights)
     sc = sim_cell.SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered)
     sink = _recording(lambda: record_commands.run_sink(cfg, args.record, args.weights or str(DEFAULT_WEIGHTS)))
     try:
         rep = sim_cell.run(cfg, detector, sc, Path(args.workdir), sink=sink)
+    except (sim_cell.WorkdirTaken, TrayBookError) as e:  # a fault in a file or a folder: a person must look
+        raise UsageError(f"app run: {e}") from None
+    except OSError as e:  # a part of the machine (a full disk): the cell stopped safely first
+        print(f"app run: the cell stopped: {e.strerror or e} ({e.filename or 'no file named'}); the arm is at "
+              "rest and the valves are safe", file=sys.stderr)
+        return 1
     finally:
         if sink is not None:
             sink.close()
     print(report.table(rep, "disordered" if args.disordered else "ordered"))
     if args.report:
-        with open(args.report, "w", encoding="utf-8") as f:
-            json.dump(rep, f, indent=1)
+        write_atomic(args.report, json.dumps(rep, indent=1))
     return 0
 
 
@@ -240,7 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
 
     s = sub.add_parser("ik", help="closed-form IK of one pose (m, rad; R = Rz·Ry·Rx)")
-    s.add_argument("pose", nargs=6, type=_finite, metavar="X Y Z RX RY RZ")
+    for name, unit in (("x", "m"), ("y", "m"), ("z", "m"), ("rx", "rad"), ("ry", "rad"), ("rz", "rad")):
+        s.add_argument(name, type=_finite, metavar=name.upper(), help=f"the pose's {name.upper()} ({unit})")
     s.add_argument("--frame", choices=("tool", "flange"), default="tool")
     s.add_argument("--current", nargs=6, type=_finite, metavar="Q", help="current joints (rad)")
     s.add_argument("--json", action="store_true")
@@ -318,9 +334,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                             format="%(asctime)s %(levelname)s %(name)s: %(message)s")
         logging.getLogger("matplotlib").setLevel(logging.WARNING)
+        logging.getLogger("canopen").setLevel(logging.WARNING)  # its INFO is every NMT change of every node
         return args.func(args)
     except UsageError as e:
         print(str(e), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `… | head`: the reader has what it wanted
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0

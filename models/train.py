@@ -113,11 +113,12 @@ def _collate(samples: list[tuple[np.ndarray, np.ndarray]], size: int) -> tuple[t
 
 def _save_checkpoint(path: Path, model: nn.Module, ema: ModelEMA, opt: torch.optim.Optimizer, epoch: int,
                      cfg: TrainConfig, best: float, history: list) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save({"model": model.state_dict(), "ema": ema.ema.state_dict(), "ema_updates": ema.updates,
-                "optimizer": opt.state_dict(), "epoch": epoch, "config": json.dumps(asdict(cfg)),
-                "best": best, "history": json.dumps(history)}, tmp)
-    tmp.replace(path)  # a kill mid-write leaves the previous checkpoint whole
+    from app.files import save_atomic
+
+    state = {"model": model.state_dict(), "ema": ema.ema.state_dict(), "ema_updates": ema.updates,
+             "optimizer": opt.state_dict(), "epoch": epoch, "config": json.dumps(asdict(cfg)),
+             "best": best, "history": json.dumps(history)}
+    save_atomic(path, lambda tmp: torch.save(state, tmp))  # a kill or a full disk leaves the previous one whole
 
 
 def _dist() -> tuple[int, int]:

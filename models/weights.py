@@ -72,10 +72,13 @@ def meta_of(model: DetectionModel, names: list[str], input_hw: tuple[int, int], 
 
 
 def save(path: str | Path, model: DetectionModel, meta: ModelMeta) -> None:
-    """Write model's tensors (fp32, CPU) and meta to path."""
+    """Write model's tensors (fp32, CPU) and meta to path: whole or not at all, so a full disk never leaves a
+    truncated weights file in place of a good one."""
+    from app.files import save_atomic
+
     state = {k: (v.float() if v.is_floating_point() else v).detach().cpu().contiguous().clone()
              for k, v in model.state_dict().items()}
-    torch.save({"format": FORMAT, "meta": meta.to_json(), "state_dict": state}, Path(path))
+    save_atomic(path, lambda tmp: torch.save({"format": FORMAT, "meta": meta.to_json(), "state_dict": state}, tmp))
 
 
 def load(path: str | Path) -> tuple[DetectionModel, ModelMeta]:

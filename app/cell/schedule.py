@@ -22,11 +22,18 @@ from typing import Protocol
 
 from app.cell.assembly import Cell, StartError
 from app.control.clock import ManualClock
-from app.control.loop import ControlError, Mode, boost
+from app.control.loop import ControlError, Mode, Status, boost
 from app.perception.frame import Frame
 from app.perception.pipeline import PerceptionThread
 
 log = logging.getLogger("cell")
+
+
+SAFE_STOP_S = 5.0  # the longest a controlled stop may take: a ramp from full speed is under a second
+
+
+def _at_rest(st: Status) -> bool:
+    return st.fault is not None and st.mode not in (Mode.MOVING, Mode.STOPPING)
 
 
 class LockstepPlant(Protocol):
@@ -86,6 +93,16 @@ class RealTime:
             self.cell.observe(got)
         self.cell.step(now)
         self.t = now + self.period
+
+    def safe_stop(self, reason: str) -> Status:
+        """After a failure of the cell's own code: the controlled stop with `reason` (the arm ramped to rest and
+        held, the valves safe), waited for; the status it ended in. The loop stops by itself."""
+        self.loop.request_stop(reason)
+        try:
+            return self.loop.wait_for(_at_rest, SAFE_STOP_S)
+        except (TimeoutError, ControlError) as e:
+            log.error("controlled stop: %s (the drives' own watch takes over when the loop ends)", e)
+            return self.loop.status
 
     def run_until(self, done: Callable[[], bool], limit_s: float) -> bool:
         """Step at the control period until done() (True) or limit_s of wall time (False)."""
@@ -173,6 +190,17 @@ class Lockstep:
     def run_until(self, done: Callable[[], bool], limit_s: float) -> bool:
         """Step until done() (True) or limit_s of cell time (False)."""
         return self._until(done, limit_s)
+
+    def safe_stop(self, reason: str) -> Status:
+        """After a failure of the cell's own code: the controlled stop with `reason`, the loop and the plant
+        stepped (not the cycle, which failed) until the arm is at rest with the valves safe; its status."""
+        self.loop.request_stop(reason)
+        for k in range(round(SAFE_STOP_S / self.period)):
+            self._cycle(self.t)  # at least a few: the safe outputs must reach the I/O node
+            self.t = round(self.t + self.period, 9)
+            if k >= 2 and _at_rest(self.loop.status):
+                break
+        return self.loop.status
 
     def close(self) -> None:
         try:

@@ -9,16 +9,24 @@ and skipped, because sticking a second cutting into a cell that may hold one is 
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from app.files import write_atomic
+
 EMPTY, RESERVED, PLANTED, FAILED, UNKNOWN = "empty", "reserved", "planted", "failed", "unknown"
+
+
+STATES = frozenset({EMPTY, RESERVED, PLANTED, FAILED, UNKNOWN})
 
 
 class TrayFull(RuntimeError):
     """No empty cell is left: the cell waits for tray-replaced."""
+
+
+class TrayBookError(ValueError):
+    """A tray book that cannot be used as it is (unreadable, or corrupt: not full); says what to do."""
 
 
 @dataclass
@@ -44,13 +52,22 @@ class TrayBook:
             book = cls(p, cells)
             book.save()
             return book
+        aside = f"move it aside (mv {p} {p}.bad) to start a fresh tray"
         try:
             d = json.loads(p.read_text(encoding="utf-8"))
-            state, records, tray_id = list(d["cells"]), list(d["records"]), int(d["tray_id"])
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            raise ValueError(f"{p}: unreadable tray book ({e}); move it aside to start a fresh tray") from None
+            state, records, tray_id = list(d["cells"]), list(d["records"]), d["tray_id"]
+        except (OSError, ValueError, KeyError, TypeError, RecursionError) as e:
+            raise TrayBookError(f"{p}: unreadable tray book ({type(e).__name__}: {e}); {aside}") from None
         if len(state) != cells:
-            raise ValueError(f"{p}: tray book has {len(state)} cells, the layout {cells}")
+            raise TrayBookError(f"{p}: tray book has {len(state)} cells, the layout {cells}; {aside}")
+        bad = next((i for i, s in enumerate(state) if not isinstance(s, str) or s not in STATES), None)
+        if bad is not None:
+            raise TrayBookError(f"{p}: corrupt tray book: cell {bad} is {state[bad]!r}, not one of "
+                                f"{', '.join(sorted(STATES))}; {aside}")
+        if len(records) != cells or not all(isinstance(r, dict) for r in records):
+            raise TrayBookError(f"{p}: corrupt tray book: {len(records)} records for {cells} cells; {aside}")
+        if isinstance(tray_id, bool) or not isinstance(tray_id, int) or tray_id < 1:
+            raise TrayBookError(f"{p}: corrupt tray book: tray_id {tray_id!r}; {aside}")
         book = cls(p, cells, tray_id, state, records)
         changed = False
         for i, s in enumerate(book.state):
@@ -63,19 +80,9 @@ class TrayBook:
         return book
 
     def save(self) -> None:
+        """Written whole or not at all (app.files): a full disk leaves the previous book, and raises."""
         data = {"tray_id": self.tray_id, "cells": self.state, "records": self.records, "saved": time.time()}
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(data, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
-        # The rename itself must reach the disk too, or a power cut can bring the old book back.
-        dirfd = os.open(self.path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dirfd)
-        finally:
-            os.close(dirfd)
+        write_atomic(self.path, json.dumps(data))
 
     def next_empty(self) -> int:
         for i, s in enumerate(self.state):

@@ -20,14 +20,20 @@ def info(path: str, as_json: bool) -> int:
 
 
 def replay(path: str, detector, weights: str, report_path: str | None, fast: bool) -> int:
+    from app.files import OutputError, check_writable, write_atomic
     from app.record import replay as rp
     from app.record.recorder import sha256
+    from app.usage import UsageError
 
+    try:
+        if report_path:  # before the replay, not after it
+            check_writable(report_path, "app replay: --report")
+    except OutputError as e:
+        raise UsageError(str(e)) from None
     rep = rp.replay(path, detector, sha256(weights), fast=fast, progress=True)
     print(rp.format_report(rep))
     if report_path:
-        with open(report_path, "w", encoding="utf-8") as f:
-            json.dump(rep, f, indent=1)
+        write_atomic(report_path, json.dumps(rep, indent=1))
     return 0
 
 

@@ -170,6 +170,11 @@ def format_info(d: dict[str, Any]) -> str:
             lines.append(f"{name}: " + ", ".join(f"{k}={v}" for k, v in kv.items()))
     if d["recorder"]:
         r = d["recorder"]
-        lines.append(f"recorder: {r.get('frames_written', 0)} frames written, {r.get('frames_dropped', 0)} "
+        lines.append(f"recorder: {counted(r.get('frames_written', 0), 'frame')} written, {r.get('frames_dropped', 0)} "
                      f"dropped, {r.get('joints_dropped', 0)} joint samples dropped")
     return "\n".join(lines)
+
+
+def counted(count: int, what: str) -> str:
+    """'1 frame', '2 frames'."""
+    return f"{count} {what}{'' if count == 1 else 's'}"

@@ -30,7 +30,7 @@ from app.perception import pipeline
 from app.perception.frame import Frame
 from app.perception.tracker import Tracker
 from app.record import topics
-from app.record.reader import Recorded, Recording, RecordingError
+from app.record.reader import Recorded, Recording, RecordingError, counted
 
 IOU_SAME = 0.5  # a replayed and a recorded box of one class overlapping this much are the same object
 
@@ -321,19 +321,19 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
 def format_report(r: dict) -> str:
     f, d, t, tm = r["frames"], r["detections"], r["targets"], r["timing"]
     same = r["weights"]["recorded"] == r["weights"]["replayed"]
-    lines = [f"replayed {f['replayed']} frames of {r['file']} with "
+    lines = [f"replayed {counted(f['replayed'], 'frame')} of {r['file']} with "
              + ("the recorded weights" if same else "other weights than recorded")
              + f" (colour recorded as {r['colour_format'] or 'unknown'})"]
     if r["colour_format"] == "jpeg":
         lines.append("  colour was recorded as JPEG (lossy): the detector now sees other pixels than it did")
-    lines.append(f"detections: {f['identical']}/{f['compared']} frames identical; {d['gained']} gained, "
+    lines.append(f"detections: {f['identical']}/{counted(f['compared'], 'frame')} identical; {d['gained']} gained, "
                  f"{d['lost']} lost ({d['recorded']} recorded, {d['replayed']} now); largest grasp shift "
                  f"{d['max_grasp_shift_px']:.2f} px")
     if f["without_recorded_detections"]:
-        lines.append(f"  {f['without_recorded_detections']} frames had no recorded detections (not yet processed "
-                     "when the recording ended)")
+        lines.append(f"  {counted(f['without_recorded_detections'], 'frame')} had no recorded detections "
+                     "(not yet processed when the recording ended)")
     if f["dropped_by_recorder"]:
-        lines.append(f"  {f['dropped_by_recorder']} frames were dropped by the recorder: the tracker saw more "
+        lines.append(f"  {counted(f['dropped_by_recorder'], 'frame')} dropped by the recorder: the tracker saw more "
                      "than this replay")
     if t["compared"]:
         err = "n/a" if t["max_error_m"] is None else f"{1000 * t['max_error_m']:.6f} mm"

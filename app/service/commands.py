@@ -96,8 +96,11 @@ def _settings(args: argparse.Namespace):
 
 def cmd_ctl(args: argparse.Namespace) -> int:
     from app.service.ctlsocket import CtlError, request
+    from app.usage import UsageError
 
     path = args.socket or (_settings(args)[1].socket if args.config else DEFAULT_SOCKET)
+    if not args.timeout > 0:
+        raise UsageError(f"app ctl: --timeout must be a positive number of seconds, got {args.timeout:g}")
     try:
         reply = request(path, args.command, args.timeout)
     except CtlError as e:
@@ -110,10 +113,10 @@ def cmd_ctl(args: argparse.Namespace) -> int:
         print(json.dumps(reply.get("status", reply)))
     elif args.command == "status":
         print(_status_text(reply["status"]))
-    if args.command == "status" and reply["status"]["age_s"] > STALE_S:
-        return CTL_REFUSED
     else:
         print(f"{args.command}: ok (the cell is {reply.get('state', '?')})")
+    if args.command == "status" and reply["status"]["age_s"] > STALE_S:
+        return CTL_REFUSED
     return 0
 
 
@@ -136,8 +139,9 @@ def _status_text(s: dict) -> str:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     from app import calibration
+    from app.cell.traybook import TrayBookError
     from app.config import ConfigError
-    from app.service.ctlsocket import ControlServer, CtlError
+    from app.service.ctlsocket import ControlServer, CtlError, SocketPathTaken
     from app.service.hardware import StartError
     from app.service.notify import Notifier
     from app.service.runtime import Service
@@ -200,9 +204,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
             service = Service(cell, s, sink, notifier)
             server = ControlServer(s.socket, s.socket_group, service.handle)
             server.start()
+            service.socket_alive = server.alive
         except BaseException as e:
             cell.close()
             sink.close()
+            if isinstance(e, SocketPathTaken):
+                raise UsageError(f"app serve: {e}") from None
             if isinstance(e, CtlError):
                 raise StartError(str(e)) from None
             raise
@@ -212,7 +219,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
             server.close()
     except ConfigError as e:
         raise UsageError(str(e)) from None
-    except (StartError, ValueError) as e:  # ValueError: an unreadable tray book
+    except TrayBookError as e:  # a fault in a file: systemd must not retry (exit 2), a person must look
+        print(f"app serve: {e}", file=sys.stderr)
+        notifier.status(f"failed: {e}")
+        return 2
+    except (StartError, ValueError) as e:
         print(f"app serve: {e}", file=sys.stderr)
         notifier.status(f"failed: {e}")
         return 1

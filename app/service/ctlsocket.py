@@ -13,6 +13,7 @@ import json
 import logging
 import os
 import socket
+import stat
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -28,6 +29,10 @@ class CtlError(RuntimeError):
     """The service cannot be reached or answered badly; the message says why and what to do."""
 
 
+class SocketPathTaken(CtlError):
+    """Something that is not our socket is at the socket's path: a fault of the configuration, not retried."""
+
+
 class ControlServer:
     """Accepts connections on its own thread; `handle(request) -> reply` runs on each connection's thread."""
 
@@ -36,6 +41,7 @@ class ControlServer:
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._closing = threading.Event()
+        self._inode: int | None = None
 
     def start(self) -> None:
         """Bind and listen; a socket file left by a dead process is replaced, a live one is an error."""
@@ -47,10 +53,20 @@ class ControlServer:
             except KeyError:
                 raise CtlError(f"control socket: no group {self.group!r} on this machine "
                                f"(service.socket_group; create it or set \"\")") from None
-        if p.exists() or p.is_symlink():
+        try:
+            mode = os.lstat(p).st_mode
+        except FileNotFoundError:
+            mode = None
+        except OSError as e:
+            raise CtlError(f"control socket {p}: cannot look at it: {e.strerror}") from None
+        if mode is not None:
+            if not stat.S_ISSOCK(mode):
+                what = "a directory" if stat.S_ISDIR(mode) else "a link" if stat.S_ISLNK(mode) else "a file"
+                raise SocketPathTaken(f"control socket {p}: {what} that is not a socket is there; it is not ours to "
+                               "remove: give service.socket (or --socket) a path of its own")
             if _answers(p):
                 raise CtlError(f"control socket {p}: another cell service is listening there")
-            p.unlink()
+            p.unlink()  # a socket left by a dead service
         try:
             p.parent.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -74,19 +90,40 @@ class ControlServer:
         s.listen(8)
         s.settimeout(0.5)
         self._sock = s
+        self._inode = os.lstat(p).st_ino  # close() removes this socket, never what someone put there since
         self._thread = threading.Thread(target=self._accept, name="ctl", daemon=True)
         self._thread.start()
         log.info("control socket %s (group %s, mode 0660)", p, self.group or "of the process")
 
+    def alive(self) -> bool:
+        """The accept thread runs (the service's health includes it)."""
+        return self._thread is not None and self._thread.is_alive()
+
     def _accept(self) -> None:
+        warned = False
         while not self._closing.is_set():
             try:
                 conn, _ = self._sock.accept()
             except TimeoutError:
                 continue
-            except OSError:
-                return
-            threading.Thread(target=self._serve, args=(conn,), name="ctl-conn", daemon=True).start()
+            except OSError as e:
+                if self._closing.is_set() or self._sock is None:
+                    return
+                if e.errno in (errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM):
+                    # Out of descriptors for now (a burst of clients): refuse until some close, never for good.
+                    if not warned:
+                        log.warning("control socket: cannot accept (%s); retrying", e.strerror)
+                        warned = True
+                    self._closing.wait(0.1)
+                    continue
+                log.error("control socket: accept failed (%s); retrying", e.strerror)
+                self._closing.wait(0.5)
+                continue
+            warned = False
+            try:
+                threading.Thread(target=self._serve, args=(conn,), name="ctl-conn", daemon=True).start()
+            except RuntimeError:  # no thread to be had: this client is refused, the socket goes on
+                conn.close()
 
     def _serve(self, conn: socket.socket) -> None:
         with conn, conn.makefile("rwb") as f:
@@ -96,7 +133,12 @@ class ControlServer:
                     line = f.readline(MAX_LINE + 1)
                     if not line:
                         return
-                    f.write((json.dumps(self._reply(line)) + "\n").encode())
+                    if len(line) > MAX_LINE and not line.endswith(b"\n"):
+                        while True:  # the whole line is refused: its tail is not a command of its own
+                            rest = f.readline(MAX_LINE + 1)
+                            if not rest or rest.endswith(b"\n"):
+                                break
+                    f.write(_encode(self._reply(line)))
                     f.flush()
             except (OSError, ValueError):
                 return  # the client went away or stalled: nothing to tell it
@@ -106,8 +148,8 @@ class ControlServer:
             return {"ok": False, "error": f"request longer than {MAX_LINE} bytes"}
         try:
             req = json.loads(line)
-        except ValueError:
-            return {"ok": False, "error": "not a JSON line; send {\"cmd\": \"status\"}"}
+        except (ValueError, RecursionError):
+            return {"ok": False, "error": "not a JSON line (or nested too deep); send {\"cmd\": \"status\"}"}
         if not isinstance(req, dict) or not isinstance(req.get("cmd"), str):
             return {"ok": False, "error": "expected an object with a string 'cmd'"}
         try:
@@ -122,11 +164,20 @@ class ControlServer:
             self._sock.close()
             self._sock = None
             try:
-                self.path.unlink()
+                if os.lstat(self.path).st_ino == self._inode:
+                    self.path.unlink()
             except FileNotFoundError:
                 pass
         if self._thread is not None:
             self._thread.join(2.0)
+
+
+def _encode(reply: dict[str, Any]) -> bytes:
+    try:
+        return (json.dumps(reply) + "\n").encode()
+    except (TypeError, ValueError) as e:  # a reply that is not JSON is a bug of ours, not the client's
+        log.error("control: a reply could not be sent as JSON: %s", e)
+        return (json.dumps({"ok": False, "error": f"internal error: reply not JSON ({e})"}) + "\n").encode()
 
 
 def _answers(path: Path) -> bool:

@@ -15,12 +15,13 @@ import queue
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any, Protocol
 
 from app.cell.cycle import FAULT, HOMING, IDLE, PAUSED, RUNNING, STOPPING, Cycle
 from app.cell.traybook import EMPTY, FAILED, PLANTED, UNKNOWN, TrayBook, TrayFull
-from app.control.loop import ControlLoop, Mode
+from app.control.loop import ControlLoop, Mode, Status
 from app.record.sink import Sink
 from app.service.ctlsocket import COMMANDS
 from app.service.notify import Notifier, watchdog_interval
@@ -51,6 +52,8 @@ class ServedCell(Protocol):
 
     def close(self) -> None: ...
 
+    def safe_stop(self, reason: str) -> Status: ...
+
 
 class Service:
     def __init__(self, cell: ServedCell, settings: ServiceSettings, sink: Sink,
@@ -69,6 +72,8 @@ class Service:
         self._measured: float | None = None  # the cell's time per wall time over the last window
         self._recorded = len(cell.cycle.records)
         self._snapshot: dict[str, Any] = {}
+        # The operator's way in: a socket whose accept thread died makes the service unhealthy (set by serve).
+        self.socket_alive: Callable[[], bool] = lambda: True
         self._publish()
 
     # ---- any thread ------------------------------------------------------------------------------
@@ -150,9 +155,10 @@ class Service:
                     time.sleep(ahead)
                 elif ahead < -MAX_LAG:
                     wall0 -= ahead
-        except Exception:
+        except Exception as e:
             log.exception("the cell loop failed; controlled stop")
-            self.loop.request_stop("the cell loop failed")
+            # The arm ramped to rest and held, the valves safe, waited for (in lockstep the loop is stepped).
+            self.cell.safe_stop(f"the cell loop failed: {type(e).__name__}: {e}")
             code = 1
         finally:
             self._shutdown(notify)
@@ -207,7 +213,9 @@ class Service:
         elif cmd == "tray-replaced":
             at_rest = c.phase in AT_REST and (c.state in (IDLE, FAULT, PAUSED) or c.book.full)
             if not at_rest:
-                refuse = f"the cell is {c.state} ({c.phase}); pause it first, then replace the tray"
+                refuse = (f"the cell is paused mid-cutting ({c.phase}); it pauses between cuttings: wait until it "
+                          "has finished this one, then replace the tray" if c.state == PAUSED else
+                          f"the cell is {c.state} ({c.phase}); pause it first, then replace the tray")
             else:
                 c.tray_replaced()
         if refuse is not None:
@@ -286,11 +294,11 @@ class Service:
         return False
 
     def _shutdown(self, notify: threading.Thread) -> None:
-        st = self.loop.status
         book = self.cell.book
         try:
             self.cell.close()
         finally:
+            st = self.loop.status  # what the outputs are now, after the stop
             try:
                 self.sink.close()
                 log.info("recording closed")
@@ -314,7 +322,7 @@ class Service:
         while not self._done.wait(every):
             if window is not None:
                 age = time.monotonic() - self._last_step
-                if age < window and self.cell.healthy():
+                if age < window and self.cell.healthy() and self.socket_alive():
                     self.notifier.watchdog()
                     stalled = False
                 elif not stalled:

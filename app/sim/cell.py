@@ -37,10 +37,30 @@ def shipped_calibration() -> Calibration:
     return Calibration(calibration.load_camera(), calibration.load_handeye().T_base_camera)
 
 
+SIM_MARK = ".cuttage-sim"  # in a work folder the twin made: its tray book is the twin's to replace
+
+
+class WorkdirTaken(ValueError):
+    """A work folder holding a tray book the twin did not make (a line's data folder, say)."""
+
+
+def fresh_book(workdir: Path) -> None:
+    """Make way for a fresh tray in workdir: remove the tray book only where the twin made the folder's book
+    (its mark is there); a tray book of anyone else's is refused, never deleted."""
+    book, mark = workdir / "traybook.json", workdir / SIM_MARK
+    if (book.exists() or book.is_symlink()) and not mark.exists():
+        raise WorkdirTaken(f"{workdir} holds a tray book the simulated cell did not make ({book}); "
+                           "give --workdir a folder of its own (the twin starts a fresh tray there)")
+    workdir.mkdir(parents=True, exist_ok=True)
+    mark.write_text("a work folder of python -m app run: its traybook.json is the simulated cell's\n",
+                    encoding="utf-8")
+    book.unlink(missing_ok=True)
+
+
 class TwinRun:
     """The twin plant, the assembled cell on it and its scheduler. `threaded`: in real time, as the service runs
     it; else lockstep on simulated time. `fresh`: start from an empty tray book (the file made by an earlier
-    run of the cell in workdir, never another)."""
+    run of the twin in workdir, never another: `fresh_book`)."""
 
     def __init__(self, cfg: CellConfig, detector, sc: SimConfig, workdir: Path, sink: Sink | None = None,
                  fresh: bool = True, threaded: bool = False) -> None:
@@ -51,7 +71,7 @@ class TwinRun:
         self.camera = self.plant.source
         try:
             if fresh:
-                (workdir / "traybook.json").unlink(missing_ok=True)
+                fresh_book(workdir)
             self.cell = Cell(cfg, twin_parts(self.plant), detector, shipped_calibration(), workdir, sink)
         except BaseException:
             self.plant.close()
@@ -152,7 +172,12 @@ def _run(cfg: CellConfig, detector, sc: SimConfig, workdir: Path, progress: bool
             return r.done() or r.cycle.state == "fault"
 
         # Simulated time is bounded by sc.time_limit; wall time too, where the world runs slower than it.
-        r.until(done, sc.time_limit / (1.0 if not threaded else 0.1))
+        try:
+            r.until(done, sc.time_limit / (1.0 if not threaded else 0.1))
+        except Exception as e:  # the cell's own code failed: the controlled stop first, then the error
+            st = r.scheduler.safe_stop(f"the cell failed: {type(e).__name__}: {e}")
+            log.error("the cell failed (%s); controlled stop: %s, valves %s", e, st.mode.value, st.valves)
+            raise
         if tty:
             sys.stderr.write("\n")
         rep = r.report()

@@ -1,0 +1,76 @@
+"""Files the cell writes: whole or not at all, and a place checked before the work that fills it.
+
+`write_atomic` writes beside the target, fsyncs, renames over it and fsyncs the folder, so a full disk, a
+kill or a power cut leaves the previous file whole (and no temporary behind). `check_writable` says, before
+a long run, that its output can be written there at all.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import IO
+
+
+class OutputError(OSError):
+    """An output that cannot be written where it was asked: says where and why in one line."""
+
+
+@contextlib.contextmanager
+def atomic(path: str | Path, mode: str = "wb") -> Iterator[IO]:
+    """A file object whose content replaces path only when the block ends without an exception."""
+    p = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    dirfd = os.open(p.parent, os.O_RDONLY)
+    try:
+        os.fsync(dirfd)  # the rename itself must reach the disk, or a power cut brings the old file back
+    finally:
+        os.close(dirfd)
+
+
+def write_atomic(path: str | Path, data: bytes | str) -> None:
+    with atomic(path, "wb" if isinstance(data, bytes) else "w") as f:
+        f.write(data)
+
+
+def save_atomic(path: str | Path, write: Callable[[str], None]) -> None:
+    """For writers that take a path (torch.save): write(tmp) beside path, then the same rename."""
+    p = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def check_writable(path: str | Path, what: str) -> Path:
+    """OutputError unless a file can be created at path (its folder exists and is writable, it is not a
+    folder itself); checked before the work, so a long run does not end in a lost result."""
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    if p.is_dir():
+        raise OutputError(f"{what} {p}: is a folder; name a file")
+    if not parent.is_dir():
+        raise OutputError(f"{what} {p}: the folder {parent} does not exist; create it first")
+    if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise OutputError(f"{what} {p}: not writable here; choose a folder you can write")
+    return p

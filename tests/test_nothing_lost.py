@@ -1,0 +1,270 @@
+"""Nothing lost, nothing unsafe: a failure of the cell's own code ends in the controlled stop; files are written
+whole or not at all; nothing the cell did not make is deleted; a corrupt tray book says so; the control
+socket survives what clients throw at it."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import socket
+import time
+from pathlib import Path
+
+import pytest
+
+from app import config
+from app.cell import traybook
+from app.cell.traybook import TrayBook, TrayBookError
+from app.cli import DEFAULT_WEIGHTS, main
+from app.control.loop import Mode
+from app.files import OutputError, check_writable, write_atomic
+from app.service.ctlsocket import MAX_LINE, ControlServer, CtlError
+from app.sim import cell as sim_cell
+
+# ---- files ---------------------------------------------------------------------------------------------
+
+
+def test_a_failed_write_leaves_the_previous_file_whole_and_no_temporary(tmp_path, monkeypatch):
+    p = tmp_path / "report.json"
+    write_atomic(p, '{"good": 1}')
+
+    def full(fd, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(OSError, match="No space"):
+        write_atomic(p, '{"half": ')
+    assert p.read_text() == '{"good": 1}'
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["report.json"]
+
+
+@pytest.mark.parametrize(("make", "says"), [
+    (lambda d: d / "missing" / "r.json", "does not exist"),
+    (lambda d: d, "is a folder"),
+])
+def test_an_output_that_cannot_be_written_is_refused_before_the_work(tmp_path, make, says):
+    with pytest.raises(OutputError, match=says):
+        check_writable(make(tmp_path), "--report")
+
+
+def test_app_run_refuses_a_report_path_before_the_run(tmp_path, capsys):
+    code = main(["run", "--cuttings", "1", "--workdir", str(tmp_path / "w"),
+                 "--report", str(tmp_path / "nowhere" / "r.json")])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "does not exist" in err[0]
+    assert not (tmp_path / "w").exists()  # nothing ran
+
+
+def test_weights_are_written_whole_or_not_at_all(tmp_path, monkeypatch):
+    import torch
+
+    from models import weights
+    from models.yolo import DetectionModel
+    from models.yolov5s import CLASS_NAMES, yolov5s
+
+    model = DetectionModel(yolov5s(len(CLASS_NAMES))).eval()
+    meta = weights.meta_of(model, CLASS_NAMES, (256, 320), "test")
+    p = tmp_path / "detector.pt"
+    weights.save(p, model, meta)
+    good = p.read_bytes()
+    real = torch.save
+
+    def half(obj, f, *a, **k):  # the disk fills half-way through
+        real(obj, f, *a, **k)
+        with open(f, "r+b") as g:
+            g.truncate(1000)
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", half)
+    with pytest.raises(OSError):
+        weights.save(p, model, meta)
+    assert p.read_bytes() == good
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["detector.pt"]
+
+
+# ---- the tray book --------------------------------------------------------------------------------------
+
+def _book(tmp_path: Path, **change) -> Path:
+    p = tmp_path / "traybook.json"
+    d = {"tray_id": 1, "cells": ["empty"] * 4, "records": [{} for _ in range(4)], "saved": 0.0, **change}
+    p.write_text(json.dumps(d))
+    return p
+
+
+@pytest.mark.parametrize(("change", "says"), [
+    ({"records": [{}]}, "1 records for 4 cells"),
+    ({"cells": ["empty", "full", "empty", "empty"]}, "cell 1 is 'full'"),
+    ({"cells": ["empty", None, "empty", "empty"]}, "cell 1 is None"),
+    ({"records": [{}, {}, {}, "x"]}, "records"),
+    ({"tray_id": 0}, "tray_id 0"),
+    ({"tray_id": "1"}, "tray_id '1'"),
+    ({"cells": ["empty"] * 3}, "3 cells, the layout 4"),
+])
+def test_a_corrupt_tray_book_is_corrupt_not_full_and_says_what_to_do(tmp_path, change, says):
+    p = _book(tmp_path, **change)
+    before = p.read_bytes()
+    with pytest.raises(TrayBookError, match=says) as e:
+        TrayBook.open(p, 4)
+    assert "move it aside" in str(e.value) and "\n" not in str(e.value)
+    assert p.read_bytes() == before  # never rewritten, never deleted
+
+
+@pytest.mark.parametrize("raw", [b"\xff\xfe not utf-8", b"[" * 100_000, b"{}", b"null"])
+def test_an_unreadable_tray_book_is_one_line(tmp_path, raw):
+    p = tmp_path / "traybook.json"
+    p.write_bytes(raw)
+    with pytest.raises(TrayBookError, match="unreadable tray book") as e:
+        TrayBook.open(p, 4)
+    assert "\n" not in str(e.value)
+
+
+def test_app_run_never_deletes_a_tray_book_it_did_not_make(tmp_path):
+    line = tmp_path / "data"  # the service's data folder, say
+    line.mkdir()
+    p = _book(line, cells=["planted"] * 4)
+    with pytest.raises(sim_cell.WorkdirTaken, match="did not make"):
+        sim_cell.fresh_book(line)
+    assert json.loads(p.read_text())["cells"] == ["planted"] * 4
+    own = tmp_path / "own"
+    sim_cell.fresh_book(own)  # a folder the twin makes is its own from then on
+    _book(own)
+    sim_cell.fresh_book(own)
+    assert not (own / "traybook.json").exists()
+
+
+# ---- the controlled stop after a failure of the cell's own code ---------------------------------------
+
+@pytest.fixture(scope="module")
+def detector():
+    from app.perception.detector import Detector
+
+    return Detector.open(DEFAULT_WEIGHTS)
+
+
+def test_a_full_disk_mid_tray_ends_in_the_controlled_stop_with_valves_safe(tmp_path, monkeypatch, detector):
+    cfg = config.load()
+    seen = {}
+    close = sim_cell.TwinRun.close
+
+    def watched(self):  # what the twin's I/O node and drives were left with, before the plant goes
+        io = self.plant.drives.io
+        bits = self.cell.control.valves.io
+        seen["cylinder"], seen["belt"] = bool(io.outputs >> bits.cylinder & 1), bool(io.outputs >> bits.belt & 1)
+        seen["mode"] = self.cell.loop.status.mode
+        close(self)
+
+    monkeypatch.setattr(sim_cell.TwinRun, "close", watched)
+    real, calls = traybook.write_atomic, []
+
+    def fill_up(path, data):
+        calls.append(path)
+        if len(calls) > 2:  # the book of a fresh tray is written; then the disk is full
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        real(path, data)
+
+    monkeypatch.setattr(traybook, "write_atomic", fill_up)
+    with pytest.raises(OSError, match="No space"):
+        sim_cell.run(cfg, detector, sim_cell.SimConfig(cuttings=2, seed=3), tmp_path / "w", progress=False)
+    assert seen == {"cylinder": False, "belt": False, "mode": Mode.FAULTED}
+
+
+# ---- the control socket ---------------------------------------------------------------------------------
+
+@pytest.fixture
+def server(tmp_path):
+    handled = []
+
+    def handle(req):
+        handled.append(req["cmd"])
+        if req["cmd"] == "bad":
+            return {"ok": True, "value": object()}  # a reply that is not JSON: a bug of ours
+        return {"ok": True, "cmd": req["cmd"]}
+
+    s = ControlServer(tmp_path / "ctl.sock", "", handle)
+    s.start()
+    yield s, handled
+    s.close()
+
+
+def _talk(path: Path, payload: bytes, replies: int) -> list[dict]:
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as c:
+        c.settimeout(5.0)
+        c.connect(str(path))
+        c.sendall(payload)
+        f = c.makefile("rb")
+        return [json.loads(f.readline()) for _ in range(replies)]
+
+
+def test_a_line_over_the_limit_is_refused_whole(server):
+    s, handled = server
+    long = b'{"cmd": "status", "pad": "' + b"x" * (3 * MAX_LINE) + b'"}\n'
+    out = _talk(s.path, long + b'{"cmd": "next"}\n', 2)
+    assert out[0]["ok"] is False and "longer" in out[0]["error"]
+    assert out[1] == {"ok": True, "cmd": "next"} and handled == ["next"]  # its tail ran as nothing
+
+
+@pytest.mark.parametrize("line", [b"[" * 50_000 + b"\n", b"\xff\xfe\n", b'{"cmd": 3}\n', b"[]\n"])
+def test_hostile_lines_get_an_error_and_the_connection_goes_on(server, line):
+    s, handled = server
+    out = _talk(s.path, line + b'{"cmd": "after"}\n', 2)
+    assert out[0]["ok"] is False
+    assert out[1] == {"ok": True, "cmd": "after"}
+
+
+def test_a_reply_that_is_not_json_is_an_error_not_a_dead_thread(server):
+    s, _ = server
+    out = _talk(s.path, b'{"cmd": "bad"}\n{"cmd": "after"}\n', 2)
+    assert out[0]["ok"] is False and "internal error" in out[0]["error"]
+    assert out[1]["ok"] is True and s.alive()
+
+
+def test_out_of_descriptors_the_socket_recovers(server, monkeypatch):
+    s, _ = server
+    sock, fails = s._sock, [0]
+    real = sock.accept
+
+    class Flaky:  # accept() of a process at its file limit, for a while
+        def accept(self):
+            if fails[0] < 5:
+                fails[0] += 1
+                time.sleep(0.01)
+                raise OSError(errno.EMFILE, "Too many open files")
+            return real()
+
+        def __getattr__(self, name):
+            return getattr(sock, name)
+
+    s._sock = Flaky()
+    time.sleep(0.8)  # the accept thread picks up the flaky socket at its next timeout
+    out = _talk(s.path, b'{"cmd": "status"}\n', 1)
+    assert out == [{"ok": True, "cmd": "status"}] and s.alive()
+
+
+@pytest.mark.parametrize("what", ["folder", "file", "link"])
+def test_the_control_socket_never_removes_what_is_not_a_socket(tmp_path, what):
+    p = tmp_path / "ctl.sock"
+    if what == "folder":
+        p.mkdir()
+        (p / "keep").write_text("x")
+    elif what == "file":
+        p.write_text("the line's notes")
+    else:
+        (tmp_path / "target").write_text("x")
+        p.symlink_to(tmp_path / "target")
+    with pytest.raises(CtlError, match="not ours to remove"):
+        ControlServer(p, "", lambda r: r).start()
+    assert p.exists() or p.is_symlink()
+    if what == "folder":
+        assert (p / "keep").read_text() == "x"
+
+
+def test_closing_leaves_a_file_put_where_the_socket_was(tmp_path):
+    p = tmp_path / "ctl.sock"
+    s = ControlServer(p, "", lambda r: r)
+    s.start()
+    p.unlink()
+    p.write_text("someone else's")
+    s.close()
+    assert p.read_text() == "someone else's"
