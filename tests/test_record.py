@@ -149,6 +149,31 @@ def test_info_says_whether_a_file_was_closed_cleanly(sim_recording, tmp_path, ca
     assert d["closed_cleanly"] is False and d["topics"][topics.COLOUR]["count"] > 0
 
 
+def test_bytes_after_the_closing_magic_make_a_file_unclean(sim_recording, tmp_path, capsys):
+    path, _ = sim_recording
+    tail = tmp_path / "tail.mcap"
+    tail.write_bytes(path.read_bytes() + b"appended by someone")
+    assert cli.main(["record", "info", str(tail)]) == 1
+    d = reader.info(tail)
+    assert not d["closed_cleanly"] and "19 bytes after the closing magic" in d["stopped"]
+
+
+def test_a_cut_file_names_where_its_readable_part_ends(sim_recording, tmp_path):
+    path, _ = sim_recording
+    ends = []
+    with open(path, "rb") as f:
+        for rec in StreamReader(f, emit_chunks=True).records:
+            if isinstance(rec, Chunk):
+                ends.append(f.tell())
+    cut_at = ends[len(ends) // 2] + 100  # inside the chunk after a whole one
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:cut_at])
+    d = reader.info(cut)
+    assert "readable up to byte " in d["stopped"], d["stopped"]
+    readable = int(d["stopped"].split("readable up to byte ")[1].split()[0])
+    assert ends[len(ends) // 2] <= readable < cut_at, d["stopped"]
+
+
 def test_replay_reproduces_the_recorded_detections_and_targets(sim_recording):
     path, det = sim_recording
     rep = replay.replay(path, det, sha256(cli.DEFAULT_WEIGHTS))

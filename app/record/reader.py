@@ -76,8 +76,10 @@ class Recording:
         self.closed_cleanly, self.stopped = False, ""
         with open(self.path, "rb") as f:
             reader = StreamReader(f, validate_crcs=True, record_size_limit=2**30)
+            good = 0  # where the last whole record ended: the readable part
             try:
                 for rec in reader.records:
+                    good = f.tell()
                     if isinstance(rec, Message):
                         ch = self.channels.get(rec.channel_id)
                         if ch is None or (wanted is not None and ch.topic not in wanted):
@@ -96,10 +98,17 @@ class Recording:
                     elif isinstance(rec, Footer):
                         self.closed_cleanly = True
             except EndOfFile:
-                self.stopped = f"cut short at byte {f.tell()}: the chunk being written then is lost"
+                self.stopped = (f"cut short: readable up to byte {good} of {self.path.stat().st_size}; the chunk "
+                                "being written then is lost")
             except Exception as e:  # noqa: BLE001 - any damage ends the readable part; what came before stays
                 why = str(e).splitlines()[0] if str(e) else ""
-                self.stopped = f"unreadable after byte {f.tell()} ({type(e).__name__}: {why})"
+                self.stopped = (f"unreadable after byte {good} of {self.path.stat().st_size}: readable up to byte "
+                                f"{good} ({type(e).__name__}: {why})")
+            else:
+                end = f.tell()
+                extra = self.path.stat().st_size - end
+                if extra > 0:  # other MCAP readers refuse such a file: it is not clean
+                    self.stopped = f"{extra} bytes after the closing magic at byte {end}: not a clean MCAP file"
             if self.closed_cleanly and self.stopped:
                 self.closed_cleanly = False
 

@@ -23,7 +23,6 @@ import json
 import logging
 import os
 import threading
-import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -122,8 +121,14 @@ class Recorder:
         self._stream: IO[bytes] | None = None
         self._writer: McapWriter | None = None
         self._open_file()  # a directory that cannot be written fails here, not on the thread
+        # The writer's: the recorder's thread writes under it, the flusher closes the open chunk under it every
+        # flush_s of wall time, also while a frame is being encoded (which takes no lock).
+        self._wlock = threading.Lock()
+        self._stop_flush = threading.Event()
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
+        self._flusher = threading.Thread(target=self._flush_loop, name="recorder-flush", daemon=True)
+        self._flusher.start()
 
     # The Sink: append and return.
     def _put(self, item: tuple) -> None:
@@ -176,6 +181,8 @@ class Recorder:
             self._closing = True
             self._cond.notify()
         self._thread.join()
+        self._stop_flush.set()
+        self._flusher.join()
         self._closed = True
         if self.frames_dropped or self.joints_dropped:
             log.warning("recording: %d frames and %d joint samples dropped (the disk was too slow)",
@@ -183,7 +190,6 @@ class Recorder:
 
     # The recorder's thread.
     def _run(self) -> None:
-        last_flush = time.monotonic()
         while True:
             with self._cond:
                 if not (self._events or self._frames or self._closing):
@@ -194,21 +200,34 @@ class Recorder:
                 done = self._closing and not events and frame is None
             if self.error is None:
                 try:
-                    for e in events:
-                        self._event(e)
-                    if frame is not None:
-                        self._frame(frame)
-                    if done or time.monotonic() - last_flush >= self.settings.flush_s:
-                        self._stats()
-                        self._flush()
-                        last_flush = time.monotonic()
-                    if done:
-                        self._finish_file()
+                    encoded = self._encode(frame) if frame is not None else None  # the slow part: no lock
+                    with self._wlock:
+                        for e in events:
+                            self._event(e)
+                        if frame is not None:
+                            self._frame(frame, encoded)
+                        if done:
+                            self._finish_file()
                 except (OSError, ValueError, RecordingError) as e:  # disk full, file gone: the cell goes on
-                    self.error = f"recording stopped: {e}"
-                    log.error("%s", self.error)
+                    self._failed(e)
             if done:
                 return
+
+    def _flush_loop(self) -> None:
+        while not self._stop_flush.wait(self.settings.flush_s):
+            with self._wlock:
+                if self.error is not None or self._closing:
+                    continue
+                try:
+                    self._stats()
+                    self._flush()
+                except (OSError, ValueError, RecordingError) as e:
+                    self._failed(e)
+
+    def _failed(self, e: Exception) -> None:
+        if self.error is None:
+            self.error = f"recording stopped: {e}"
+            log.error("%s", self.error)
 
     def _next_path(self) -> Path:
         n = len(self.files)
@@ -288,7 +307,7 @@ class Recorder:
         self._last_stamp = max(self._last_stamp, stamp)
         self._writer.add_message(self._channel(topic, message), ns, data, ns, sequence)
 
-    def _frame(self, f: Frame) -> None:
+    def _encode(self, f: Frame) -> bytes:
         s = self.settings
         bgr = cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR)
         if s.colour == "png":
@@ -297,7 +316,11 @@ class Recorder:
             ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, s.jpeg_quality])
         if not ok:
             raise ValueError(f"frame {f.seq}: the {s.colour} encoder failed")
-        self._write(topics.COLOUR, f.stamp, topics.colour_image(f.stamp, buf.tobytes(), s.colour), f.seq)
+        return buf.tobytes()
+
+    def _frame(self, f: Frame, colour: bytes) -> None:
+        s = self.settings
+        self._write(topics.COLOUR, f.stamp, topics.colour_image(f.stamp, colour, s.colour), f.seq)
         self._write(topics.DEPTH, f.stamp, topics.depth_image(f.stamp, f.depth), f.seq)
         self.frames_written += 1
         if self._stream.tell() >= s.max_bytes:
