@@ -14,6 +14,8 @@ from typing import Any
 import numpy as np
 import yaml
 
+from app.files import write_atomic
+
 CALIB_DIR = Path(__file__).resolve().parents[1] / "calib"
 DEFAULT_CAMERA = CALIB_DIR / "camera.yaml"
 DEFAULT_HANDEYE = CALIB_DIR / "handeye.yaml"
@@ -70,6 +72,10 @@ def read_yaml(path: Path | str) -> dict[str, Any]:
         data = yaml.safe_load(p.read_text(encoding="utf-8"))
     except OSError as e:
         raise CalibrationError(p, "<file>", f"a readable YAML file ({e.strerror})") from None
+    except UnicodeDecodeError as e:
+        raise CalibrationError(p, "<file>", f"UTF-8 text (byte {e.start} is not)") from None
+    except RecursionError:
+        raise CalibrationError(p, "<file>", "YAML nested no deeper than a calibration file is") from None
     except yaml.YAMLError as e:
         raise CalibrationError(p, "<file>", f"valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(data, dict):
@@ -123,7 +129,7 @@ def save_camera(path: Path | str, cam: CameraInfo, rms: float | None = None, ext
         data["rms_px"] = float(rms)
     data.update(extra or {})
     text = yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
-    _atomic_write(path, (f"# {note}\n" if note else "") + text)
+    write_atomic(path, (f"# {note}\n" if note else "") + text)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -168,11 +174,6 @@ def save_handeye(path: Path | str, he: HandEye, note: str = "", extra: dict | No
         data["residuals"] = {"translation_m": float(he.residual_m), "rotation_rad": float(he.residual_rad or 0.0)}
     data.update(extra or {})
     text = (f"# {note}\n" if note else "") + yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
-    _atomic_write(path, text)
+    write_atomic(path, text)
 
 
-def _atomic_write(path: Path | str, text: str) -> None:
-    p = Path(path)
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(p)

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from app import transforms
+from app.files import OutputError, atomic, check_writable, write_atomic
 from app.usage import DEFAULT_WEIGHTS, UsageError, load_config, open_detector
 
 __all__ = ["DEFAULT_WEIGHTS", "UsageError", "build_parser", "main", "open_detector"]
@@ -82,8 +83,8 @@ def cmd_kin(args: argparse.Namespace) -> int:
     if args.kin_cmd == "urdf":
         text = urdf.urdf(model)
         if args.out:
-            with open(args.out, "w", encoding="utf-8") as f:
-                f.write(text)
+            _writable(args.out, "app kin urdf: -o")
+            write_atomic(args.out, text)
         else:
             sys.stdout.write(text)
         return 0
@@ -109,14 +110,28 @@ def _joints(text: str) -> list[float]:
     return [_finite(p) for p in parts]
 
 
+MAX_RATE = 100_000.0  # Hz: --rate of plan's samples; a motion of seconds at this is megabytes, not gigabytes
+
+
+def _writable(path: str, what: str) -> None:
+    """UsageError (one line) unless an output can be written at path: checked before the work."""
+    try:
+        check_writable(path, what)
+    except OutputError as e:
+        raise UsageError(str(e)) from None
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     from app.planning import planner, plot
 
     model = _model(args)
     if len(args.via) != 2:
         raise UsageError(f"app plan: expected exactly 2 --via points, got {len(args.via)}")
-    if args.rate <= 0:
-        raise UsageError("app plan: --rate must be positive")
+    if not 0 < args.rate <= MAX_RATE:
+        raise UsageError(f"app plan: --rate must be in (0, {MAX_RATE:g}] Hz, got {args.rate:g}")
+    for path, what in ((args.out, "--out"), (args.plot, "--plot")):
+        if path:
+            _writable(path, f"app plan: {what}")
     w = np.array([args.from_, *args.via, args.to])
     try:
         result = planner.plan(model, w, args.method)
@@ -127,8 +142,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
         t, q, qd, qdd = result.trajectory.grid(args.rate)
         header = "t," + ",".join(f"q{i}" for i in range(1, 7)) + "," + ",".join(f"qd{i}" for i in range(1, 7)) \
             + "," + ",".join(f"qdd{i}" for i in range(1, 7))
-        np.savetxt(args.out, np.column_stack([t, q, qd, qdd]), delimiter=",", header=header, comments="",
-                   fmt="%.9g")
+        with atomic(args.out, "w") as f:
+            np.savetxt(f, np.column_stack([t, q, qd, qdd]), delimiter=",", header=header, comments="", fmt="%.9g")
     if args.plot:
         histories = None
         if result.history is not None:
@@ -196,13 +211,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not verdict.ok:
         raise UsageError(f"app run: calibration refused: {'; '.join(verdict.reasons)}")
     from app.cell.traybook import TrayBookError
-    from app.files import OutputError, check_writable, write_atomic
 
-    try:
-        if args.report:  # before the run, not after it
-            check_writable(args.report, "app run: --report")
-    except OutputError as e:
-        raise UsageError(str(e)) from None
+    if args.report:  # before the run, not after it
+        _writable(args.report, "app run: --report")
     detector = open_detector(args.weights)
     sc = sim_cell.SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered)
     sink = _recording(lambda: record_commands.run_sink(cfg, args.record, args.weights or str(DEFAULT_WEIGHTS)))

@@ -311,8 +311,12 @@ def load(path: Path | str | None = None, strict: bool = True) -> CellConfig:
         text = p.read_text(encoding="utf-8")
     except OSError as e:
         raise ConfigError(p, "<file>", "a readable TOML file", e.strerror) from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(p, "<file>", f"UTF-8 text (byte {e.start} is not)") from None
     try:
         table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(p, "<file>", f"valid TOML ({e})") from None
+    except RecursionError:
+        raise ConfigError(p, "<file>", "TOML nested no deeper than a cell configuration is") from None
     return parse(table, p, strict)

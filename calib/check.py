@@ -140,7 +140,7 @@ def verify(camera_path: Path | str = calibration.DEFAULT_CAMERA,
     if not isinstance(cam_rec, dict) or not isinstance(cam_rec.get("rms_px"), (int, float)):
         reasons.append(f"{camera_path}: no record of a calibration (key 'calibration.rms_px'): "
                        "run python -m calib intrinsics")
-    elif not cam_rec["rms_px"] <= MAX_RMS_PX:
+    elif isinstance(cam_rec["rms_px"], bool) or not 0 <= cam_rec["rms_px"] <= MAX_RMS_PX:
         reasons.append(f"{camera_path}: reprojection RMS {cam_rec['rms_px']:.2f} px is over {MAX_RMS_PX} px: "
                        "recalibrate the intrinsics with sharper, still views")
     predicted = None
@@ -149,10 +149,13 @@ def verify(camera_path: Path | str = calibration.DEFAULT_CAMERA,
                        "run python -m calib handeye")
     else:
         predicted = float(he_rec["predicted_grasp_error_m"])
+        if isinstance(he_rec["predicted_grasp_error_m"], bool) or not predicted >= 0:  # an error is never below 0
+            reasons.append(f"{handeye_path}: predicted grasp error {he_rec['predicted_grasp_error_m']!r} is not a "
+                           "length: rerun python -m calib handeye")
         if he_rec.get("camera") != fingerprint(cam):
             reasons.append(f"{handeye_path}: made with other intrinsics than {camera_path}: "
                            "rerun python -m calib handeye with this camera file")
-        if he_file.residual_m is None or not he_file.residual_m <= MAX_HANDEYE_RMS_M:
+        if he_file.residual_m is None or not 0 <= he_file.residual_m <= MAX_HANDEYE_RMS_M:
             reasons.append(f"{handeye_path}: sample residual {_mm(he_file.residual_m)} is over "
                            f"{1e3 * MAX_HANDEYE_RMS_M:.1f} mm: check the board is rigid on the gripper, "
                            "redo the samples")

@@ -268,3 +268,66 @@ def test_closing_leaves_a_file_put_where_the_socket_was(tmp_path):
     p.write_text("someone else's")
     s.close()
     assert p.read_text() == "someone else's"
+
+
+# ---- one line, never a traceback ----------------------------------------------------------------------
+
+def _files(tmp_path: Path) -> dict[str, Path]:
+    bad = tmp_path / "not-utf8.toml"
+    bad.write_bytes(b"\xff\xfe[arm]\n")
+    deep = tmp_path / "deep.toml"
+    deep.write_text("a = " + "[" * 3000 + "]" * 3000 + "\n")
+    yaml_bad = tmp_path / "camera.yaml"
+    yaml_bad.write_bytes(b"\xff\xfe: 1\n")
+    yaml_deep = tmp_path / "deep.yaml"
+    yaml_deep.write_text("a: " + "[" * 3000 + "]" * 3000 + "\n")
+    return {"bad": bad, "deep": deep, "yaml_bad": yaml_bad, "yaml_deep": yaml_deep}
+
+
+HOME = ["1.2827", "-1.2632", "0.4714", "0", "0.7917", "2.8535"]
+
+
+@pytest.mark.parametrize(("argv", "code"), [
+    (["config", "check", "{bad}"], 2),
+    (["config", "check", "{deep}"], 2),
+    (["--config", "{bad}", "run", "--cuttings", "1"], 2),
+    (["kin", "urdf", "-o", "{tmp}/missing/sj603a.urdf"], 2),
+    (["plan", "--from", ",".join(HOME), "--via", ",".join(HOME), "--via", ",".join(HOME), "--to", ",".join(HOME),
+      "--rate", "1e9"], 2),
+    (["plan", "--from", ",".join(HOME), "--via", ",".join(HOME), "--via", ",".join(HOME), "--to", ",".join(HOME),
+      "--out", "{tmp}/missing/p.csv"], 2),
+    (["ctl", "--socket", "{tmp}/none.sock", "--timeout", "-1", "status"], 2),
+])
+def test_bad_input_gets_one_line_and_no_traceback(tmp_path, capsys, argv, code):
+    f = _files(tmp_path)
+    argv = [a.format(tmp=tmp_path, **f) for a in argv]
+    assert main(argv) == code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in err[0], err
+
+
+@pytest.mark.parametrize("which", ["yaml_bad", "yaml_deep"])
+def test_a_calibration_file_that_is_not_text_or_nests_too_deep_is_one_line(tmp_path, which):
+    from app import calibration
+    from app.calibration import CalibrationError
+
+    with pytest.raises(CalibrationError) as e:
+        calibration.load_camera(_files(tmp_path)[which])
+    assert "\n" not in str(e.value)
+
+
+def test_an_impossible_calibration_record_is_refused(tmp_path):
+    import shutil
+
+    import yaml
+
+    from app import calibration
+    from calib.check import verify
+
+    cam, he = tmp_path / "camera.yaml", tmp_path / "handeye.yaml"
+    shutil.copy(calibration.DEFAULT_CAMERA, cam)
+    d = yaml.safe_load(calibration.DEFAULT_HANDEYE.read_text())
+    d["calibration"]["predicted_grasp_error_m"] = -0.001
+    he.write_text(yaml.safe_dump(d))
+    v = verify(cam, he)
+    assert not v.ok and any("not a length" in r for r in v.reasons)
