@@ -25,6 +25,7 @@ from app.kinematics.model import ArmModel
 from app.planning import moves, planner
 from app.sim import faults
 from app.sim.drives import SimulatedDrives, control_on_sim, drive_od
+from app.sim.plant import THREADED_FOLLOWING_ERROR
 
 
 @pytest.fixture(scope="module")
@@ -209,6 +210,8 @@ def _tolerant(settings: ControlSettings, **bus) -> ControlSettings:
 def test_real_time_threads_stream_a_move_and_disable(settings, cfg, standard, rt_core, sync_source):
     w, traj = standard
     tolerant = dataclasses.replace(_tolerant(settings, sync_source=sync_source), rt_core=rt_core)
+    if rt_core == "python":  # the fallback shares the GIL: under load its feedback is stale by tens of ms
+        tolerant = dataclasses.replace(tolerant, following_error=THREADED_FOLLOWING_ERROR)
     r = control_on_sim(tolerant, w[0], sync_watchdog=250)
     try:
         assert r.loop.rt_core == rt_core
