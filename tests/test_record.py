@@ -383,3 +383,22 @@ def test_a_full_disk_stops_the_recording_not_the_cell(cfg, tmp_path):
     rec.close()
     assert "No space left" in rec.error
     assert not reader.info(path)["closed_cleanly"]  # what reached the disk still reads
+
+
+def test_the_open_chunk_is_flushed_on_time_while_a_frame_is_encoded(cfg, tmp_path, monkeypatch):
+    """A crash loses at most flush_s of events, even while the recorder spends longer than that on one frame."""
+    cam, T, frames = _frames(cfg, 1)
+    rec = Recorder(tmp_path / "r.mcap", camera=cam, T_base_camera=T, settings=RecordingSettings(flush_s=0.2))
+    flushed: list[float] = []
+    real_flush, real_encode = rec._flush, rec._encode
+    monkeypatch.setattr(rec, "_flush", lambda: (flushed.append(time.monotonic()), real_flush()))
+    monkeypatch.setattr(rec, "_encode", lambda f: (time.sleep(1.5), real_encode(f))[1])  # a slow encoder
+    rec.state(0.0, "running")
+    time.sleep(0.3)
+    t0 = time.monotonic()
+    rec.frame(frames[0])
+    rec.valves(0.1, {"gripper": True})
+    time.sleep(1.6)
+    rec.close()
+    during = [t for t in flushed if t0 < t < t0 + 1.5]
+    assert len(during) >= 4, flushed  # every 0.2 s while the frame took 1.5 s (on a loaded machine, most)
