@@ -207,9 +207,20 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     if args.cuttings < 1:
         raise UsageError("app run: --cuttings must be at least 1")
-    verdict = verify()
+    from app import calibration
+    from app.cell.assembly import Calibration
+    from app.config import ConfigError
+    from app.service import settings as service_settings
+
+    try:  # the configuration's calibration files, as serve checks them
+        svc = service_settings.from_config(cfg)
+    except ConfigError as e:
+        raise UsageError(str(e)) from None
+    verdict = verify(svc.camera_calibration, svc.handeye)
     if not verdict.ok:
         raise UsageError(f"app run: calibration refused: {'; '.join(verdict.reasons)}")
+    calib = Calibration(calibration.load_camera(svc.camera_calibration),
+                        calibration.load_handeye(svc.handeye).T_base_camera)
     from app.cell.traybook import TrayBookError
 
     if args.report:  # before the run, not after it
@@ -218,7 +229,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     sc = sim_cell.SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered)
     sink = _recording(lambda: record_commands.run_sink(cfg, args.record, args.weights or str(DEFAULT_WEIGHTS)))
     try:
-        rep = sim_cell.run(cfg, detector, sc, Path(args.workdir), sink=sink)
+        rep = sim_cell.run(cfg, detector, sc, Path(args.workdir), sink=sink, calib=calib)
     except (sim_cell.WorkdirTaken, TrayBookError) as e:  # a fault in a file or a folder: a person must look
         raise UsageError(f"app run: {e}") from None
     except OSError as e:  # a part of the machine (a full disk): the cell stopped safely first

@@ -331,3 +331,31 @@ def test_an_impossible_calibration_record_is_refused(tmp_path):
     he.write_text(yaml.safe_dump(d))
     v = verify(cam, he)
     assert not v.ok and any("not a length" in r for r in v.reasons)
+
+
+# ---- config check says ok only when the cell will run --------------------------------------------------
+
+@pytest.mark.parametrize(("old", "new", "key"), [
+    ("height = 0.200", "height = 1e300", "<cell>"),  # a belt no cutting lies on within reach
+    ("xyz = [0.0, 0.0, 0.100]", "xyz = [0.0, 0.0, -0.300]", "<cell>"),  # a tool offset far behind the flange
+    ("origin = [0.36, -0.21, 0.200]", "origin = [5.0, -0.21, 0.200]", "<cell>"),  # a tray 5 m away
+    ("push_stroke = 0.030", "push_stroke = 5.0", "<cell>"),
+    ("rows = 4", "rows = 2000", "tray.rows"),
+    ("  [0.0, 0.272, 0.0, 0.0],", "  [0.0, 0.0, 0.0, 0.0],", "<cell>"),  # an MD-H table with a2 = 0
+    ("pick_x = [0.08, 0.28]", "pick_x = [1.5, 1.8]", "belt.pick_x"),  # would run for ever doing nothing
+    ("speed = 0.05", "speed = 0.9", "belt.speed"),  # a belt faster than the arm: likewise
+])
+def test_config_check_refuses_what_would_not_run(tmp_path, capsys, old, new, key):
+    text = config.DEFAULT_PATH.read_text()
+    assert old in text
+    p = tmp_path / "cell.toml"
+    p.write_text(text.replace(old, new, 1))
+    assert main(["config", "check", str(p)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"key '{key}'" in err[0] and "Traceback" not in err[0], err
+
+
+def test_config_check_passes_the_shipped_file_and_says_what_it_built(capsys):
+    assert main(["config", "check", str(config.DEFAULT_PATH)]) == 0
+    out = capsys.readouterr().out
+    assert "tray of 32 cells reachable" in out and "pick zone in reach" in out and "stream " in out

@@ -3,6 +3,7 @@ the way the service will read them at start. Exit 0 when usable, 2 with the firs
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -27,14 +28,78 @@ def check(path: Path | str) -> str:
     RecordingSettings.from_config(cfg)  # recording
     stream = _stream(cfg.path, control)
     calibration.load_camera(svc.camera_calibration)
-    calibration.load_handeye(svc.handeye)
+    he = calibration.load_handeye(svc.handeye)
+    _weights(cfg.path, svc.weights)
+    built = _builds(cfg, control, he.T_base_camera)
     for name in cfg.tables:
         if name not in KNOWN_SECTIONS:
             print(f"{path}: section [{name}] is read by no part of the cell (a typo?)", file=sys.stderr)
     b = control.bus
     return (f"{path}: ok: mode {svc.mode}; planner {cycle.method}; bus {b.interface} {b.channel} at {b.bitrate} bit/s, "
             f"SYNC {b.period * 1e3:g} ms; stream {stream}; valves {control.valves.backend}; socket {svc.socket}; "
-            f"data {svc.data_dir}")
+            f"data {svc.data_dir}; {built}")
+
+
+MAX_TRAY_CELLS = 512  # the layout's cells; a plug tray has 32 to 288
+
+
+def _weights(path: Path | str, weights: str | None) -> None:
+    if weights is None:
+        return
+    p = Path(weights)
+    if not p.is_file() or not os.access(p, os.R_OK):
+        raise config.ConfigError(path, "service.weights", "a readable weights file (.pt or .onnx)", str(p))
+
+
+def _builds(cfg: config.CellConfig, control: ControlSettings, T_base_camera) -> str:
+    """What the cell builds at start, built here (the arm model, the cell's geometry, the cycle with the
+    inclination table of every tray cell), and what would leave it running for ever doing nothing (a pick
+    zone out of reach, a belt faster than the arm). ConfigError with the first problem in one line."""
+    import math
+
+    import numpy as np
+
+    from app import layout
+    from app.cell.assembly import make_cycle
+    from app.kinematics import ik
+    from app.kinematics.model import ArmModel
+    from app.perception import pipeline
+
+    t = cfg.tray
+    if t.rows * t.cols > MAX_TRAY_CELLS:
+        raise config.ConfigError(cfg.path, "tray.rows", f"a tray of at most {MAX_TRAY_CELLS} cells",
+                                 f"{t.rows} × {t.cols}")
+    if cfg.belt.speed >= cfg.arm.max_tcp_speed:
+        raise config.ConfigError(cfg.path, "belt.speed", f"slower than the arm's TCP limit "
+                                 f"(arm.max_tcp_speed {cfg.arm.max_tcp_speed} m/s): the arm could never catch a "
+                                 "cutting", cfg.belt.speed)
+    try:
+        with np.errstate(all="raise"):
+            model = ArmModel.from_config(cfg)
+            cycle = make_cycle(cfg, model, None, pipeline.tracker(cfg), None, T_base_camera, period=control.period)
+    except config.ConfigError:
+        raise
+    except Exception as e:  # noqa: BLE001 - whatever the start would fail with, said here in one line
+        why = str(e).splitlines()[0] if str(e) else ""
+        raise config.ConfigError(cfg.path, "<cell>", f"a cell that can be built (it fails with "
+                                 f"{type(e).__name__}: {why})") from None
+    alphas = cycle.transfers.alpha  # every cell has one, or the build above failed naming the cell
+    (x0, x1), (y0, y1) = cfg.belt.pick_x, cfg.belt.pick_y
+    out = []
+    for x in (x0, x1):
+        for y in (y0, y1):
+            pose = layout.grasp_pose(0.0, np.array([x, y, cfg.belt.height]))
+            try:
+                ok = any(sol.within_limits for sol in ik.solve(model, pose))
+            except Exception:  # noqa: BLE001 - Unreachable and any other refusal: out of reach
+                ok = False
+            if not ok:
+                out.append(f"({x:g}, {y:g})")
+    if out:
+        raise config.ConfigError(cfg.path, "belt.pick_x", "a pick zone the arm reaches at belt height (out of "
+                                 f"reach: {', '.join(out)})")
+    return f"tray of {len(alphas)} cells reachable at {math.degrees(min(alphas)):.0f}°–" \
+           f"{math.degrees(max(alphas)):.0f}°; pick zone in reach"
 
 
 def _stream(path: Path | str, control: ControlSettings) -> str:

@@ -63,7 +63,7 @@ class TwinRun:
     run of the twin in workdir, never another: `fresh_book`)."""
 
     def __init__(self, cfg: CellConfig, detector, sc: SimConfig, workdir: Path, sink: Sink | None = None,
-                 fresh: bool = True, threaded: bool = False) -> None:
+                 fresh: bool = True, threaded: bool = False, calib: Calibration | None = None) -> None:
         self.cfg, self.sc, self.threaded = cfg, sc, threaded
         # In real time the twin answers from a process of its own, as a line's drives and camera do.
         self.plant = TwinProcess(cfg, sc) if threaded else TwinPlant(cfg, sc)
@@ -72,7 +72,7 @@ class TwinRun:
         try:
             if fresh:
                 fresh_book(workdir)
-            self.cell = Cell(cfg, twin_parts(self.plant), detector, shipped_calibration(), workdir, sink)
+            self.cell = Cell(cfg, twin_parts(self.plant), detector, calib or shipped_calibration(), workdir, sink)
         except BaseException:
             self.plant.close()
             raise
@@ -127,11 +127,11 @@ class TwinRun:
 
 
 def run(cfg: CellConfig, detector, sc: SimConfig, workdir: Path, progress: bool = True,
-        sink: Sink | None = None, threaded: bool = False) -> dict:
+        sink: Sink | None = None, threaded: bool = False, calib: Calibration | None = None) -> dict:
     """Run the twin until sc.cuttings cuttings were handled (stuck or missed); the report's figures (with
-    `wall_s` for a threaded run)."""
+    `wall_s` for a threaded run). calib: what the cell computes with (default: the shipped files)."""
     with detector_threads(cfg, threaded):
-        return _run(cfg, detector, sc, workdir, progress, sink, threaded)
+        return _run(cfg, detector, sc, workdir, progress, sink, threaded, calib)
 
 
 @contextlib.contextmanager
@@ -152,8 +152,8 @@ def detector_threads(cfg: CellConfig, threaded: bool) -> Iterator[None]:
 
 
 def _run(cfg: CellConfig, detector, sc: SimConfig, workdir: Path, progress: bool, sink: Sink | None,
-         threaded: bool) -> dict:
-    r = TwinRun(cfg, detector, sc, workdir, sink, threaded=threaded)
+         threaded: bool, calib: Calibration | None = None) -> dict:
+    r = TwinRun(cfg, detector, sc, workdir, sink, threaded=threaded, calib=calib)
     wall0 = time.monotonic()
     try:
         r.start()
