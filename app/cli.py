@@ -189,8 +189,14 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.n < 1:
         raise UsageError("app sim dataset: --n must be at least 1")
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"app sim dataset: --out {out} is a file; name a folder (it is made)")
     if out.exists() and any(out.iterdir()):
         raise UsageError(f"app sim dataset: {out} exists and is not empty; choose a new folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"app sim dataset: cannot make {out}: {e.strerror}") from None
     summary = dataset.write(out, args.n, args.seed, load_config(args.config), args.disordered)
     print(json.dumps({"out": str(out), **summary}))
     return 0

@@ -52,6 +52,10 @@ def read_spec(path: str | Path) -> DataSpec:
         d = yaml.safe_load(p.read_text(encoding="utf-8"))
     except OSError as e:
         raise DatasetError(f"{p}: cannot read ({e.strerror})") from None
+    except UnicodeDecodeError as e:
+        raise DatasetError(f"{p}: not UTF-8 text (byte {e.start})") from None
+    except RecursionError:
+        raise DatasetError(f"{p}: nested too deep for a data set description") from None
     except yaml.YAMLError as e:
         raise DatasetError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(d, dict):
@@ -90,7 +94,14 @@ def read_labels(path: Path, nc: int) -> np.ndarray:
     if not path.is_file():
         raise DatasetError(f"{path}: label file missing (an image without objects needs an empty file)")
     rows = []
-    for no, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise DatasetError(f"{path}: not UTF-8 text (byte {e.start}); a label file is lines 'class cx cy w h'") \
+            from None
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot read ({e.strerror})") from None
+    for no, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         parts = line.split()

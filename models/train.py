@@ -254,8 +254,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = TrainConfig(data=args.data or "", out=args.out, epochs=args.epochs, batch=args.batch, crop=args.img,
                       lr0=lr0, optimizer=args.optimizer, seed=args.seed, init=args.weights, val_max=args.val_max,
                       momentum=0.937 if args.optimizer == "sgd" else 0.9)
-    if cfg.crop % 32:
-        p.error("--img must be a multiple of 32")
+    if cfg.crop % 32 or not 32 <= cfg.crop <= 2048:
+        p.error(f"--img must be a multiple of 32 from 32 to 2048, got {cfg.crop}")
+    for name, v in (("--epochs", cfg.epochs), ("--batch", cfg.batch)):
+        if v < 1:
+            p.error(f"{name} must be at least 1, got {v}")
     res = train(cfg, resume=args.resume, stop_after=args.stop_after)
     print(json.dumps({k: res[k] for k in ("map50", "map50_95", "classes")} if res else {}))
     return 0

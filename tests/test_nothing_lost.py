@@ -359,3 +359,27 @@ def test_config_check_passes_the_shipped_file_and_says_what_it_built(capsys):
     assert main(["config", "check", str(config.DEFAULT_PATH)]) == 0
     out = capsys.readouterr().out
     assert "tray of 32 cells reachable" in out and "pick zone in reach" in out and "stream " in out
+
+
+def test_training_inputs_that_are_not_text_or_out_of_range_are_one_line(tmp_path, capsys):
+    from models import data
+    from models.__main__ import main as models_main
+
+    bad = tmp_path / "data.yaml"
+    bad.write_bytes(b"\xff\xfe: 1\n")
+    assert models_main(["train", "--data", str(bad), "--epochs", "1"]) == 2
+    assert "not UTF-8" in capsys.readouterr().err
+    labels = tmp_path / "a.txt"
+    labels.write_bytes(b"\xff 0.5 0.5 0.1 0.1\n")
+    with pytest.raises(data.DatasetError, match="not UTF-8"):
+        data.read_labels(labels, 1)
+    with pytest.raises(SystemExit) as e:
+        models_main(["train", "--data", str(bad), "--img", "0"])
+    assert e.value.code == 2 and "--img must be" in capsys.readouterr().err
+
+
+def test_sim_dataset_refuses_a_file_for_its_folder(tmp_path, capsys):
+    f = tmp_path / "afile"
+    f.write_text("mine")
+    assert main(["sim", "dataset", "--out", str(f), "--n", "2"]) == 2
+    assert "is a file" in capsys.readouterr().err and f.read_text() == "mine"
