@@ -383,3 +383,18 @@ def test_sim_dataset_refuses_a_file_for_its_folder(tmp_path, capsys):
     f.write_text("mine")
     assert main(["sim", "dataset", "--out", str(f), "--n", "2"]) == 2
     assert "is a file" in capsys.readouterr().err and f.read_text() == "mine"
+
+
+def test_a_recording_with_a_record_that_is_not_its_json_is_one_line(tmp_path, capsys):
+    from mcap.writer import Writer
+
+    p = tmp_path / "hostile.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start()
+        channel = w.register_channel("/recorder/stats", "json", w.register_schema("stats", "jsonschema", b"{}"))
+        w.add_message(channel, 1, b"{not json" + b"[" * 10_000, 1)
+        w.finish()
+    assert main(["record", "info", str(p)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not the JSON" in err[0]

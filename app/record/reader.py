@@ -41,7 +41,12 @@ class Recorded:
         return self.log_time / 1e9
 
     def json(self) -> Any:
-        return json.loads(self.data)
+        """The payload as JSON; RecordingError (one line) where it is not: a damaged or foreign file."""
+        try:
+            return json.loads(self.data)
+        except (ValueError, RecursionError) as e:
+            raise RecordingError(f"{self.topic} message {self.sequence} at {self.stamp:.3f} s: not the JSON "
+                                 f"it should be ({type(e).__name__}); the file is damaged or not the cell's") from None
 
 
 @dataclass
