@@ -49,6 +49,37 @@ class ModelMeta:
                    stride=[int(s) for s in d["stride"]], source=str(d["source"]))
 
 
+# What a file's metadata may ask the loader to build, checked before anything is allocated: yolov5x is 1.33 deep
+# and 1.25 wide with 1,024 channels at most before the width multiple; a hostile file asking for more would
+# allocate gigabytes first.
+MAX_MULTIPLE, MAX_CHANNELS, MAX_REPEATS, MAX_LAYERS, MAX_CLASSES = 2.0, 2048, 32, 64, 1000
+
+
+def check_cfg(cfg: object) -> None:
+    """ValueError unless the network config is of a size the loader may build (a bound, not a validation)."""
+    if not isinstance(cfg, dict):
+        raise ValueError("the network config is not a mapping")
+    for key in ("depth_multiple", "width_multiple"):
+        v = cfg.get(key, 1.0)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= MAX_MULTIPLE:
+            raise ValueError(f"{key} {v!r} outside (0, {MAX_MULTIPLE}]")
+    nc = cfg.get("nc")
+    if isinstance(nc, bool) or not isinstance(nc, int) or not 1 <= nc <= MAX_CLASSES:
+        raise ValueError(f"nc {nc!r} outside 1..{MAX_CLASSES}")
+    layers = [*cfg.get("backbone", []), *cfg.get("head", [])]
+    if len(layers) > MAX_LAYERS:
+        raise ValueError(f"{len(layers)} layers, more than {MAX_LAYERS}")
+    for i, row in enumerate(layers):
+        if not isinstance(row, (list, tuple)) or len(row) != 4 or not isinstance(row[3], (list, tuple)):
+            raise ValueError(f"layer {i} is not [from, number, module, args]")
+        n, args = row[1], row[3]
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_REPEATS:
+            raise ValueError(f"layer {i}: repeat {n!r} outside 1..{MAX_REPEATS}")
+        big = [a for a in args if isinstance(a, int) and not isinstance(a, bool) and abs(a) > MAX_CHANNELS]
+        if big:
+            raise ValueError(f"layer {i}: argument {big[0]} larger than {MAX_CHANNELS}")
+
+
 def check_input_hw(input_hw: tuple[int, int], max_stride: int) -> tuple[int, int]:
     """input_hw as ints, or ValueError unless both sides are positive multiples of the network's largest stride."""
     h, w = (int(v) for v in input_hw)
@@ -96,6 +127,7 @@ def load(path: str | Path) -> tuple[DetectionModel, ModelMeta]:
         raise WeightsError(f"{path}: not a weights file of ours (format {FORMAT!r} expected)")
     try:
         meta = ModelMeta.from_json(blob["meta"])
+        check_cfg(meta.cfg)  # before the network is built: a hostile size is refused, not allocated
         model = DetectionModel(meta.cfg)
         model.load_state_dict(blob["state_dict"], strict=True)
         check_input_hw(meta.input_hw, int(model.stride.max()))

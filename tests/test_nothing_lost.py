@@ -398,3 +398,24 @@ def test_a_recording_with_a_record_that_is_not_its_json_is_one_line(tmp_path, ca
     assert main(["record", "info", str(p)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not the JSON" in err[0]
+
+
+@pytest.mark.parametrize(("key", "value"), [("width_multiple", 1000.0), ("depth_multiple", 50.0), ("nc", 10**6)])
+def test_a_weights_file_asking_for_a_huge_network_is_refused_before_it_is_built(tmp_path, key, value):
+    import torch
+
+    from models import weights
+    from models.yolo import DetectionModel
+    from models.yolov5s import CLASS_NAMES, yolov5s
+
+    model = DetectionModel(yolov5s(len(CLASS_NAMES))).eval()
+    meta = weights.meta_of(model, CLASS_NAMES, (256, 320), "test")
+    p = tmp_path / "huge.pt"
+    weights.save(p, model, meta)
+    blob = torch.load(p, weights_only=True)
+    cfg = json.loads(blob["meta"])
+    cfg["cfg"][key] = value
+    blob["meta"] = json.dumps(cfg)
+    torch.save(blob, p)
+    with pytest.raises(weights.WeightsError, match=key):
+        weights.load(p)
