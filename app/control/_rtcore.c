@@ -77,7 +77,7 @@ typedef struct {
     double counts_per_rad[MAXJ], offset_counts[MAXJ];
     double lower[MAXJ], upper[MAXJ], velocity[MAXJ], acceleration[MAXJ];
     double following_error;
-    int64_t period_ns, deadline_ns, heartbeat_timeout_ns, enable_timeout_ns, refresh_ns;
+    int64_t period_ns, deadline_ns, heartbeat_timeout_ns, enable_timeout_ns, refresh_ns, nmt_grace_ns;
     int32_t heartbeat_every, feedback_timeout, max_missed, missed_window;
     int32_t send_sync;         /* 1: the core is the SYNC source */
     int32_t priority;          /* SCHED_FIFO; 0: normal */
@@ -115,6 +115,7 @@ typedef struct {
     int n_nodes;
     int32_t node_ids[MAXNODES];
     int64_t heartbeat_ns[MAXNODES];
+    int64_t nmt_grace_until;   /* after a reset's NMT start: a heartbeat sent before it may still say pre-op */
     int32_t position[MAXJ];
     int32_t controlwords[MAXJ];
     double hist[FEEDBACK_DELAY + 1][MAXJ];
@@ -377,7 +378,7 @@ static void check(core *c, int64_t now, const int *states, const double *q_actua
         int64_t age = now - c->heartbeat_ns[i];
         if (age > s->heartbeat_timeout_ns)
             latch(c, F_HEARTBEAT, now, "node %d: no heartbeat for %.0f ms", c->node_ids[i], age / 1e6);
-        else if (c->st.nmt_state[i] != 5) {
+        else if (c->st.nmt_state[i] != 5 && now > c->nmt_grace_until) {
             int ns = c->st.nmt_state[i];
             const char *name = ns == 0 ? "boot-up" : ns == 4 ? "stopped" : ns == 127 ? "pre-operational" : NULL;
             if (name) latch(c, F_HEARTBEAT, now, "node %d: NMT %s", c->node_ids[i], name);
@@ -879,6 +880,7 @@ int rt_reset(void *h, int64_t now_ns) {
         }
         for (int j = 0; j < c->cfg.n; j++) c->st.feedback_age[j] = 0;
         c->st.inputs_age = 0;
+        c->nmt_grace_until = now_ns + c->cfg.nmt_grace_ns;
     }
     pthread_mutex_unlock(&c->mu);
     return was;

@@ -411,7 +411,7 @@ class ControlLoop:
             age = now - m.heartbeat_ns[node]
             if age > timeout_ns:
                 self._latch(FaultKind.HEARTBEAT, f"node {node}: no heartbeat for {age / 1e6:.0f} ms", now)
-            elif m.nmt_state[node] != NMT_OPERATIONAL:
+            elif m.nmt_state[node] != NMT_OPERATIONAL and now > m.nmt_grace_until:
                 st = m.nmt_state[node]
                 self._latch(FaultKind.HEARTBEAT, f"node {node}: NMT {NMT_NAMES.get(st, st)}", now)
         for j, age in enumerate(m.feedback_age):

@@ -69,6 +69,7 @@ IO_TPDO = Pdo(((IO_INPUTS, 1, 8),), struct.Struct("<B"))
 SYNCHRONOUS, EVENT_DRIVEN = 1, 255  # PDO transmission types: every SYNC / on change (outputs act at once)
 COB_INVALID, COB_NO_RTR = 0x8000_0000, 0x4000_0000  # PDO COB-ID bits 31 (not valid) and 30 (no RTR allowed)
 ABSENT = (0x0602_0000, 0x0609_0011)  # SDO aborts: no such object, no such sub-index
+NMT_GRACE_HEARTBEATS = 2  # node heartbeats after a reset's NMT start before a not-operational one is a fault
 MODE_TIMEOUT = 0.5  # s: a drive may show a new mode of operation (0x6061) some ms after the write (0x6060)
 
 
@@ -126,6 +127,7 @@ class Master:
         self.inputs_age = 0
         self.nmt_state = dict.fromkeys(self.nodes, NMT_OPERATIONAL)
         self.heartbeat_ns = dict.fromkeys(self.nodes, 0)
+        self.nmt_grace_until = 0  # ns: see restart()
         self.emcy: list[Emcy] = []
         self.bus_error: str | None = None
         self.bits = 0.0  # on the wire, sent and received, since the last reset_load()
@@ -414,6 +416,8 @@ class Master:
             self.heartbeat_ns[node_id] = now
         self.feedback_age = [0] * len(self.feedback_age)
         self.inputs_age = 0
+        # A heartbeat sent before the node took the start may still say pre-operational: not a fault yet.
+        self.nmt_grace_until = now + round(NMT_GRACE_HEARTBEATS * self.settings.node_heartbeat * 1e9)
 
     def send_setpoints(self, controlwords: list[int], targets: list[int]) -> bool:
         """One RPDO per drive: controlword and target position (counts); latched by the drives at SYNC."""

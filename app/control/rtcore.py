@@ -35,7 +35,7 @@ from app.control import cia402
 from app.control.clock import Clock
 from app.control.fdbus import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG
 from app.control.loop import ControlError, Mode, Status
-from app.control.master import NMT_START, Master
+from app.control.master import NMT_GRACE_HEARTBEATS, NMT_START, Master
 from app.control.settings import ControlSettings
 from app.control.supervisor import Fault, FaultKind
 from app.control.valves import ValveInputs, ValveOutputs
@@ -63,7 +63,7 @@ class RtConfig(ctypes.Structure):
                 ("lower", _f64 * MAXJ), ("upper", _f64 * MAXJ), ("velocity", _f64 * MAXJ),
                 ("acceleration", _f64 * MAXJ), ("following_error", _f64),
                 ("period_ns", _i64), ("deadline_ns", _i64), ("heartbeat_timeout_ns", _i64),
-                ("enable_timeout_ns", _i64), ("refresh_ns", _i64),
+                ("enable_timeout_ns", _i64), ("refresh_ns", _i64), ("nmt_grace_ns", _i64),
                 ("heartbeat_every", _i32), ("feedback_timeout", _i32), ("max_missed", _i32),
                 ("missed_window", _i32), ("send_sync", _i32), ("priority", _i32), ("safe_clear", _i32),
                 ("io_estop_bit", _i32), ("n_warnings", _i32), ("warnings", _i32 * MAXWARN), ("capacity", _i32)]
@@ -199,6 +199,7 @@ def _config(settings: ControlSettings) -> RtConfig:
     c.heartbeat_timeout_ns = round(b.heartbeat_timeout * 1e9)
     c.enable_timeout_ns = round(s.enable_timeout * 1e9)
     c.refresh_ns = round(s.valves.refresh * 1e9)
+    c.nmt_grace_ns = round(NMT_GRACE_HEARTBEATS * b.node_heartbeat * 1e9)
     c.heartbeat_every = max(1, int(b.master_heartbeat / s.period + 1e-9))
     c.feedback_timeout = s.feedback_timeout
     c.max_missed = s.max_missed_deadlines
