@@ -45,20 +45,21 @@ from app.sim.world import Held, World, WorldConfig
 log = logging.getLogger("sim")
 
 # In real time on a shared machine the twin allows more than the line. The setpoint stream is off the GIL
-# (the real-time core), but the simulated drives are Python in the twin's process (with the renderer), and a
-# virtual machine whose cores other work shares stalls any thread now and then: measured here, a bare native
-# thread at SCHED_FIFO woke from 4 ms sleeps up to 7-22 ms late (`bench stream` prints it as host_wake_*),
-# and the core's own cycle starts have been seen 104-106 ms apart under two busy neighbours. So the threaded
-# twin counts a cycle late only past a whole period, latches only when half the window is late, gives its
-# drives 250 missing SYNCs (1 s) rather than 2 before they drop the master, both sides 200 ms of silence
-# (heartbeats, 25 cycles without a position) rather than 50 ms and 3 cycles, and a following error of
-# 0.15 rad rather than 0.05 (a position 17 ms stale reads as 0.05 rad at J4's 3 rad/s). EMCY, the drives'
+# (the real-time core), but the simulated drives are Python in the twin's process, where the renderer holds
+# the GIL for tens of ms at a time, and a virtual machine whose cores other work shares stalls any thread now
+# and then: measured here, a bare native thread at SCHED_FIFO woke from 4 ms sleeps up to 7-22 ms late
+# (`bench stream` prints it as host_wake_*), the core's own cycle starts have been seen 106 ms apart, and the
+# twin's drives silent for over 100 ms while the core streamed on time, both beside two busy neighbours. So
+# the threaded twin counts a cycle late only past a whole period, latches only when half the window is late,
+# gives its drives 250 missing SYNCs (1 s) rather than 2 before they drop the master, both sides 1 s of
+# silence (heartbeats, 250 cycles without a position) rather than 50 ms and 3 cycles, and a following error
+# of 0.15 rad rather than 0.05 (a position 17 ms stale reads as 0.05 rad at J4's 3 rad/s). EMCY, the drives'
 # states and every other check are the line's.
 THREADED_DEADLINE_SHARE = 1.0  # of the period
 THREADED_MISSED_SHARE = 0.5  # of the missed-deadline window
 THREADED_SYNC_WATCHDOG = 250  # periods
-THREADED_HEARTBEAT_TIMEOUT = 0.2  # s
-THREADED_FEEDBACK_CYCLES = 25
+THREADED_HEARTBEAT_TIMEOUT = 1.0  # s
+THREADED_FEEDBACK_CYCLES = 250
 THREADED_FOLLOWING_ERROR = 0.15  # rad
 # SCHED_FIFO for the twin's drives (and the Python loop, where it is the stream) where [control] asks for
 # none, so that a core other processes share does not hold them off (refused: a warning). The real-time core
