@@ -20,14 +20,16 @@ class OutputError(OSError):
 
 
 @contextlib.contextmanager
-def atomic(path: str | Path, mode: str = "wb") -> Iterator[IO]:
-    """A file object whose content replaces path only when the block ends without an exception."""
+def _beside(path: str | Path) -> Iterator[str]:
+    """A temporary name beside path; when the block ends without an exception its file, fsync'ed, replaces
+    path and the folder is fsync'ed (the rename itself must reach the disk, or a power cut brings the old file
+    back); else it is removed."""
     p = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
-            yield f
-            f.flush()
+        yield tmp
+        with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, p)
     except BaseException:
@@ -36,9 +38,16 @@ def atomic(path: str | Path, mode: str = "wb") -> Iterator[IO]:
         raise
     dirfd = os.open(p.parent, os.O_RDONLY)
     try:
-        os.fsync(dirfd)  # the rename itself must reach the disk, or a power cut brings the old file back
+        os.fsync(dirfd)
     finally:
         os.close(dirfd)
+
+
+@contextlib.contextmanager
+def atomic(path: str | Path, mode: str = "wb") -> Iterator[IO]:
+    """A file object whose content replaces path only when the block ends without an exception."""
+    with _beside(path) as tmp, open(tmp, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
+        yield f
 
 
 def write_atomic(path: str | Path, data: bytes | str) -> None:
@@ -48,18 +57,8 @@ def write_atomic(path: str | Path, data: bytes | str) -> None:
 
 def save_atomic(path: str | Path, write: Callable[[str], None]) -> None:
     """For writers that take a path (torch.save): write(tmp) beside path, then the same rename."""
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    os.close(fd)
-    try:
+    with _beside(path) as tmp:
         write(tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 def check_writable(path: str | Path, what: str) -> Path:

@@ -123,6 +123,22 @@ def boost(who: str, nice: int = BOOST_NICE) -> bool:
     return True
 
 
+def wait_for(status: Callable[[], Status], predicate: Callable[[Status], bool], timeout: float,
+             died: Callable[[], BaseException | None] = lambda: None) -> Status:
+    """Poll status() every 2 ms until predicate holds (ControlError once the stream died, TimeoutError with the
+    last status after timeout s): either stream's wait_for."""
+    end = time.monotonic() + timeout
+    while True:
+        st = status()
+        if predicate(st):
+            return st
+        if died() is not None:
+            raise ControlError(f"the control loop died: {died()!r}")
+        if time.monotonic() > end:
+            raise TimeoutError(f"control: still {st.mode.value} after {timeout} s (fault: {st.fault})")
+        time.sleep(0.002)
+
+
 class ControlLoop:
     rt_core = "python"
 
@@ -219,16 +235,7 @@ class ControlLoop:
 
     def wait_for(self, predicate: Callable[[Status], bool], timeout: float) -> Status:
         """Poll the status until predicate holds; raises TimeoutError with the last status."""
-        end = time.monotonic() + timeout
-        while True:
-            st = self.status
-            if predicate(st):
-                return st
-            if self.died is not None:
-                raise ControlError(f"the control loop died: {self.died!r}")
-            if time.monotonic() > end:
-                raise TimeoutError(f"control: still {st.mode.value} after {timeout} s (fault: {st.fault})")
-            time.sleep(0.002)
+        return wait_for(lambda: self.status, predicate, timeout, lambda: self.died)
 
     def close(self, timeout: float = 3.0) -> None:
         """Bring the arm to rest, disable the drives and end the thread."""

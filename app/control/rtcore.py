@@ -34,7 +34,7 @@ from canopen.emcy import EmcyError
 from app.control import cia402
 from app.control.clock import Clock
 from app.control.fdbus import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG
-from app.control.loop import ControlError, Mode, Status
+from app.control.loop import ControlError, Mode, Status, wait_for
 from app.control.master import NMT_GRACE_HEARTBEATS, NMT_START, Master
 from app.control.settings import ControlSettings
 from app.control.supervisor import Fault, FaultKind
@@ -490,14 +490,7 @@ class CoreLoop:
         self.core.lib.rt_step(self.core.handle, self.clock.now_ns())
 
     def wait_for(self, predicate: Callable[[Status], bool], timeout: float) -> Status:
-        end = time.monotonic() + timeout
-        while True:
-            st = self.status
-            if predicate(st):
-                return st
-            if time.monotonic() > end:
-                raise TimeoutError(f"control: still {st.mode.value} after {timeout} s (fault: {st.fault})")
-            time.sleep(0.002)
+        return wait_for(lambda: self.status, predicate, timeout)
 
     def close(self, timeout: float = 3.0) -> None:
         """Bring the arm to rest, disable the drives, end the core's thread and let go of the descriptor."""

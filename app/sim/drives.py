@@ -36,6 +36,7 @@ from app.control.loop import Status, realtime
 from app.control.master import Master
 from app.control.settings import ControlSettings
 from app.control.stream import Loop, open_stream
+from app.sim import child
 from app.sim.nodes import EMCY_HEARTBEAT, SYNC_WATCHDOG, SimDrive, SimIoNode, SimNode
 from app.sim.od import drive_od
 from app.sim.wire import MasterFdWire, NodeFdWire
@@ -412,14 +413,7 @@ class DrivesProcess:
         if self._closed:
             return
         self._closed = True
-        try:
-            self.call("close", timeout=5.0)
-        except (TimeoutError, RuntimeError, OSError, EOFError):
-            pass
-        self._proc.join(5.0)
-        if self._proc.is_alive():
-            self._proc.kill()
-            self._proc.join(2.0)
+        child.end(self._proc, lambda: self.call("close", timeout=5.0))
         self.bus.shutdown()
         self._conn.close()
 
@@ -427,7 +421,6 @@ class DrivesProcess:
 def _drives_main(settings: ControlSettings, q0: np.ndarray, wire: socket.socket, conn, priority: int,
                  sync_watchdog: float, kernel_stamps: bool) -> None:
     import logging as logging_
-    import os
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -436,35 +429,18 @@ def _drives_main(settings: ControlSettings, q0: np.ndarray, wire: socket.socket,
                              wire=wire, kernel_stamps=kernel_stamps)
     drives.start()
     conn.send(("ok", "ready"))
-    parent = os.getppid()
+
+    def handle(request: tuple) -> object:
+        what = request[0]
+        if what == "inject":
+            return getattr(drives, request[1])(*request[2])
+        if what == "records":
+            return [d.log.since(request[1]) for d in drives.drives]
+        if what == "syncs":
+            return np.array(drives.sync_stamps), drives.missed_setpoints
+        raise ValueError(f"unknown request {what!r}")
+
     try:
-        while True:
-            if not conn.poll(1.0):
-                if os.getppid() != parent:
-                    break
-                continue
-            try:
-                request = conn.recv()
-            except EOFError:
-                break
-            what = request[0]
-            try:
-                if what == "close":
-                    conn.send(("ok", None))
-                    break
-                if what == "inject":
-                    getattr(drives, request[1])(*request[2])
-                    reply = None
-                elif what == "records":
-                    reply = [d.log.since(request[1]) for d in drives.drives]
-                elif what == "syncs":
-                    reply = (np.array(drives.sync_stamps), drives.missed_setpoints)
-                elif what == "states":
-                    reply = ([d.state for d in drives.drives], drives.io.outputs if drives.io else None)
-                else:
-                    raise ValueError(f"unknown request {what!r}")
-                conn.send(("ok", reply))
-            except Exception as e:
-                conn.send(("error", f"{what}: {e}"))
+        child.serve(conn, handle)
     finally:
         drives.close()

@@ -20,7 +20,6 @@ import atexit
 import contextlib
 import logging
 import multiprocessing
-import os
 import socket
 import sys
 import threading
@@ -38,7 +37,7 @@ from app.kinematics.fk import fk
 from app.kinematics.model import ArmModel
 from app.perception.frame import Frame
 from app.perception.source import CameraError
-from app.sim import render, truth
+from app.sim import child, render, truth
 from app.sim.drives import SYNC_WATCHDOG, SimulatedDrives, pumped
 from app.sim.world import Held, World, WorldConfig
 
@@ -392,15 +391,7 @@ class TwinProcess:
             return
         self._closed = True
         atexit.unregister(self.close)
-        if self._proc is not None and self._proc.is_alive():
-            try:
-                self._call("close", timeout=5.0)
-            except (TimeoutError, RuntimeError, OSError, EOFError):
-                pass
-            self._proc.join(5.0)
-            if self._proc.is_alive():
-                self._proc.kill()
-                self._proc.join(2.0)
+        child.end(self._proc, lambda: self._call("close", timeout=5.0))
         if hasattr(self, "bus"):
             self.bus.shutdown()
         if hasattr(self, "_conn"):
@@ -455,47 +446,32 @@ def _plant_main(cfg: CellConfig, sc: SimConfig, wire: socket.socket, conn, shm_n
     shm = shared_memory.SharedMemory(name=shm_name)
     plant = TwinPlant(cfg, sc, threaded=True, wire=wire)
     h, w = truth.CAMERA.height, truth.CAMERA.width
-    buf = np.ndarray((h * w * 5,), np.uint8, shm.buf)
+    frame_buf = [np.ndarray((h * w * 5,), np.uint8, shm.buf)]  # let go before the shared memory closes
     conn.send(("ready",))
-    parent = os.getppid()
+
+    def handle(request: tuple) -> object:
+        what = request[0]
+        if what == "start_world":
+            return plant.world_clock.start(request[1])
+        if what == "frame":
+            f = plant.source.read(request[1])
+            buf = frame_buf[0]
+            buf[: h * w * 3] = f.rgb.reshape(-1)
+            buf[h * w * 3:].view(np.uint16)[:] = f.depth.reshape(-1)
+            return f.seq, f.stamp
+        if what == "results":
+            return list(plant.results)
+        if what == "passed":
+            return plant.passed(request[1])
+        if what == "kept":
+            return plant.source.kept()
+        if what == "inject":
+            return getattr(plant.drives, request[1])(*request[2])
+        raise ValueError(f"unknown request {what!r}")
+
     try:
-        while True:
-            try:
-                if not conn.poll(1.0):
-                    if os.getppid() != parent:  # the cell's process died without closing us
-                        break
-                    continue
-                request = conn.recv()
-            except EOFError:  # the cell's process is gone
-                break
-            what = request[0]
-            try:
-                if what == "close":
-                    conn.send(("ok", None))
-                    break
-                if what == "start_world":
-                    plant.world_clock.start(request[1])
-                    reply = None
-                elif what == "frame":
-                    f = plant.source.read(request[1])
-                    buf[: h * w * 3] = f.rgb.reshape(-1)
-                    buf[h * w * 3:].view(np.uint16)[:] = f.depth.reshape(-1)
-                    reply = (f.seq, f.stamp)
-                elif what == "results":
-                    reply = list(plant.results)
-                elif what == "passed":
-                    reply = plant.passed(request[1])
-                elif what == "kept":
-                    reply = plant.source.kept()
-                elif what == "inject":
-                    getattr(plant.drives, request[1])(*request[2])
-                    reply = None
-                else:
-                    raise ValueError(f"unknown request {what!r}")
-                conn.send(("ok", reply))
-            except Exception as e:
-                conn.send(("error", f"{what}: {e}"))
+        child.serve(conn, handle)
     finally:
         plant.close()
-        del buf
+        frame_buf.clear()
         shm.close()
