@@ -61,6 +61,22 @@ def save_atomic(path: str | Path, write: Callable[[str], None]) -> None:
         write(tmp)
 
 
+def save_figure(path: str | Path, fig) -> None:
+    """A matplotlib figure, in the format its name says, written as write_atomic writes."""
+    fmt = Path(path).suffix.lstrip(".").lower() or "png"
+    save_atomic(path, lambda tmp: fig.savefig(tmp, format=fmt, dpi=110))
+
+
+def write_image(path: str | Path, image) -> None:
+    """An OpenCV image (BGR or grey), encoded as its name says (.png, .jpg), written as write_atomic writes."""
+    import cv2
+
+    ok, buf = cv2.imencode(Path(path).suffix or ".png", image)
+    if not ok:
+        raise OutputError(f"{path}: OpenCV cannot encode an image of this kind; name it .png or .jpg")
+    write_atomic(path, buf.tobytes())
+
+
 def check_writable(path: str | Path, what: str) -> Path:
     """OutputError unless a file can be created at path (its folder exists and is writable, it is not a
     folder itself); checked before the work, so a long run does not end in a lost result."""

@@ -18,6 +18,7 @@ import numpy as np
 
 from app import calibration, config, layout
 from app.calibration import CalibrationError
+from app.files import OutputError, check_writable
 from app.perception.source import CameraError
 from calib import check, handeye, intrinsics
 from calib.board import Board, BoardError, parse
@@ -344,7 +345,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         args = build_parser().parse_args(argv)
+        for opt in ("out", "picture"):  # before the work: a calibration is not lost for want of a folder
+            if getattr(args, opt, None):
+                check_writable(args.__dict__[opt], f"calib {args.cmd}: --{opt}")
         return args.func(args)
+    except OutputError as e:
+        print(str(e), file=sys.stderr)
+        return 2
     except UsageError as e:
         print(str(e), file=sys.stderr)
         return 2

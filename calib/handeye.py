@@ -28,8 +28,9 @@ from scipy.spatial.transform import Rotation
 
 from app import transforms
 from app.calibration import CameraInfo
+from app.files import write_atomic
 from calib.board import Board, BoardError, Detection, parse
-from calib.intrinsics import CalibrationFailed
+from calib.intrinsics import CalibrationFailed, read_yaml
 
 MIN_SAMPLES = 6
 RECOMMENDED_SAMPLES = 15
@@ -95,13 +96,8 @@ def read_samples_file(folder: Path) -> tuple[str | None, list[tuple[str, np.ndar
     path = folder / "samples.yaml"
     if not folder.is_dir():
         raise CalibrationFailed(f"{folder}: not a folder of samples")
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except OSError:
-        raise CalibrationFailed(f"{path}: missing: a samples folder holds samples.yaml "
-                                "(board, and per sample an image and the joints q in rad)") from None
-    except yaml.YAMLError as e:
-        raise CalibrationFailed(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    data = read_yaml(path, "a samples folder holds samples.yaml (board, and per sample an image and the "
+                           "joints q in rad)")
     if not isinstance(data, dict) or not isinstance(data.get("samples"), list):
         raise CalibrationFailed(f"{path}: key 'samples': expected a list of {{image: FILE, q: [6 joints, rad]}}")
     out = []
@@ -117,7 +113,7 @@ def read_samples_file(folder: Path) -> tuple[str | None, list[tuple[str, np.ndar
 
 def write_samples_file(folder: Path, board: Board, samples: list[tuple[str, np.ndarray]]) -> None:
     data = {"board": board.spec, "samples": [{"image": n, "q": [float(v) for v in q]} for n, q in samples]}
-    (folder / "samples.yaml").write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    write_atomic(folder / "samples.yaml", yaml.safe_dump(data, sort_keys=False))
 
 
 def board_of(folder: Path, spec: str | None) -> Board:

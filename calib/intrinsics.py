@@ -10,8 +10,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import yaml
 
 from app.calibration import CameraInfo
+from app.files import write_image
 from calib.board import Board, Detection
 
 MIN_VIEWS = 6
@@ -21,6 +23,21 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 class CalibrationFailed(Exception):
     """The calibration cannot be made from this input; the message says what to do."""
+
+
+def read_yaml(path: Path, missing: str) -> object:
+    """A calibration input's YAML document; CalibrationFailed naming the file and the fault (missing says
+    what the file should hold)."""
+    try:
+        return yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise CalibrationFailed(f"{path}: not readable ({e.strerror}): {missing}") from None
+    except UnicodeDecodeError as e:
+        raise CalibrationFailed(f"{path}: not UTF-8 text (byte {e.start} is not); save it as UTF-8") from None
+    except RecursionError:
+        raise CalibrationFailed(f"{path}: nested deeper than a calibration input is") from None
+    except yaml.YAMLError as e:
+        raise CalibrationFailed(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
 
 
 @dataclass(frozen=True)
@@ -223,5 +240,5 @@ def picture(path: Path, views: list[View], result: Intrinsics, example: np.ndarr
         for p in views[0].detection.pixels:
             cv2.circle(ex, (int(round(p[0])), int(round(p[1]))), max(3, w // 300), (0, 0, 255), 1, cv2.LINE_AA)
         panels.append(ex)
-    cv2.imwrite(str(path), np.hstack(panels))
+    write_image(path, np.hstack(panels))
 

@@ -15,6 +15,7 @@ import numpy as np
 import yaml
 
 from app.calibration import CameraInfo
+from app.files import write_atomic
 from calib.board import Board
 from calib.handeye import pose_of
 from calib.intrinsics import CalibrationFailed, View
@@ -54,4 +55,4 @@ def fit(views: list[View], board: Board, cam: CameraInfo, T_base_camera: np.ndar
 def save(path: Path, plane: Plane, note: str = "") -> None:
     data = {"frame": "base", "normal": [float(v) for v in plane.normal], "point": [float(v) for v in plane.point],
             "height_m": float(plane.point[2]), "tilt_deg": plane.tilt_deg, "rms_m": plane.rms_m}
-    path.write_text((f"# {note}\n" if note else "") + yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    write_atomic(path, (f"# {note}\n" if note else "") + yaml.safe_dump(data, sort_keys=False))

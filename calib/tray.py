@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from calib.intrinsics import CalibrationFailed
+from app.files import write_atomic
+from calib.intrinsics import CalibrationFailed, read_yaml
 
 
 @dataclass(frozen=True)
@@ -26,12 +27,7 @@ class TrayFrame:
 
 def read_points(path: Path) -> tuple[str, list[tuple[tuple[int, int], list[float]]]]:
     """('touched', [(cell, q)]) or ('seen', [(cell, pixel)]) from a reference-points file."""
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise CalibrationFailed(f"{path}: not readable ({e.strerror})") from None
-    except yaml.YAMLError as e:
-        raise CalibrationFailed(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    data = read_yaml(path, "a tray reference-points file (touched: or seen:)")
     kinds = [k for k in ("touched", "seen") if isinstance(data, dict) and k in data]
     if len(kinds) != 1:
         raise CalibrationFailed(f"{path}: expected one key, 'touched' (cell + q per point) or 'seen' (cell + pixel)")
@@ -74,4 +70,4 @@ def fit(cells: list[tuple[int, int]], measured: np.ndarray, pitch: float) -> Tra
 def save(path: Path, tray: TrayFrame, note: str = "") -> None:
     data = {"frame": "base", "origin": [float(v) for v in tray.origin], "yaw": float(tray.yaw),
             "residuals_m": [float(v) for v in tray.residuals_m]}
-    path.write_text((f"# {note}\n" if note else "") + yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    write_atomic(path, (f"# {note}\n" if note else "") + yaml.safe_dump(data, sort_keys=False))

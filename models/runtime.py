@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import inspect
 import json
+import tempfile
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,6 +23,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from app.files import save_atomic
 from models import weights
 from models.weights import ModelMeta
 from models.yolo import DetectionModel
@@ -97,17 +99,18 @@ def export_onnx(model: DetectionModel, meta: ModelMeta, path: str | Path, opset:
     # The TorchScript exporter needs no extra package (the dynamo one needs onnxscript); torch ≥ 2.9 makes dynamo
     # the default and warns about the legacy path, older torch (the Jetson's) has no such argument.
     legacy: dict[str, Any] = {"dynamo": False} if "dynamo" in inspect.signature(torch.onnx.export).parameters else {}
-    with warnings.catch_warnings():
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(model, (x,), str(path), input_names=["images"], output_names=["output0"],
+        raw = Path(tmp) / "model.onnx"  # the exporter writes in place: the named file is written once, whole
+        torch.onnx.export(model, (x,), str(raw), input_names=["images"], output_names=["output0"],
                           opset_version=opset, do_constant_folding=True, **legacy)
-    proto = onnx.load(str(path))
+        proto = onnx.load(str(raw))
     onnx.checker.check_model(proto)
     for key, value in {"names": json.dumps(meta.names), "input_hw": json.dumps(list(meta.input_hw)),
                        "stride": json.dumps(meta.stride), "source": meta.source}.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
-    onnx.save(proto, str(path))
+    save_atomic(path, lambda t: onnx.save(proto, t))
 
 
 def open_backend(path: str | Path, *, device: str = "cpu", half: bool = False,

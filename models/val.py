@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 import torch
 
+from app.files import save_figure
 from models import processing, weights
 from models.data import Item, read_spec, scan
 from models.yolo import DetectionModel
@@ -178,7 +179,7 @@ def _plot(path: str, stats: dict, names: list[str]) -> None:
     ax.set_ylim(0, 1.02)
     ax.legend(loc="lower left")
     ax.set_title("precision–recall at IoU 0.5")
-    fig.savefig(path, dpi=110)
+    save_figure(path, fig)
     plt.close(fig)
 
 

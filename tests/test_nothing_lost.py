@@ -419,3 +419,57 @@ def test_a_weights_file_asking_for_a_huge_network_is_refused_before_it_is_built(
     torch.save(blob, p)
     with pytest.raises(weights.WeightsError, match=key):
         weights.load(p)
+
+
+@pytest.mark.parametrize(("points", "out", "says"), [
+    (b"\xff\xfe touched: []\n", "tray.yaml", "not UTF-8"),
+    (b"touched: " + b"[" * 3000 + b"]" * 3000 + b"\n", "tray.yaml", "nested deeper"),
+    (b"touched: [{cell: [0, 0], q: [0, 0, 0, 0, 0, 0]}]\n", "missing/tray.yaml", "does not exist"),
+])
+def test_calib_tray_inputs_and_outputs_are_one_line(tmp_path, capsys, points, out, says):
+    from calib.__main__ import main as calib_main
+
+    p = tmp_path / "points.yaml"
+    p.write_bytes(points)
+    assert calib_main(["tray", "--points", str(p), "-o", str(tmp_path / out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in err[0] and says in err[0], err
+    assert not (tmp_path / out).exists()
+
+
+def test_a_failed_boot_on_the_line_closes_the_bus_and_the_camera(tmp_path, monkeypatch, capsys):
+    """The line's parts (a bus with no drives on it, a camera) are closed when the drives do not boot."""
+    import can
+
+    from app.control import master
+    from app.service import hardware
+
+    text = (Path(config.__file__).parent / "cell.toml").read_text()
+    text = text.replace('mode = "sim"', 'mode = "hardware"').replace('interface = "socketcan"', 'interface = "virtual"')
+    text = text.replace('channel = "can0"', f'channel = "boot-{os.getpid()}"').replace("boot_timeout = 3.0",
+                                                                                    "boot_timeout = 0.3")
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text(text)
+    opened: dict[str, object] = {}
+
+    class Camera:
+        closed = False
+
+        def read(self, timeout: float = 1.0):
+            return None
+
+        def close(self) -> None:
+            Camera.closed = True
+
+    def bus(settings):
+        opened["bus"] = can.Bus(interface=settings.interface, channel=settings.channel)
+        return opened["bus"]
+
+    monkeypatch.setattr(hardware, "open_camera", lambda s, cam: Camera())
+    monkeypatch.setattr(master, "open_bus", bus)
+    code = main(["--config", str(cfg), "serve", "--socket", str(tmp_path / "s.sock"), "--data-dir",
+                 str(tmp_path / "d"), "--recording-dir", str(tmp_path / "r")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and err[-1].startswith("app serve: CAN:"), err
+    assert opened["bus"]._is_shutdown and Camera.closed
+    assert not (tmp_path / "s.sock").exists() and not (tmp_path / "d" / "traybook.json").exists()

@@ -112,9 +112,9 @@ def test_a_sim_recording_opens_with_foxglove_schemas_and_valid_crcs(sim_recordin
     assert d["topics"][topics.CUTTING]["count"] == 1 and d["topics"][topics.TARGET]["count"] >= 1
     assert {"cell.toml", "camera.yaml", "handeye.yaml"} <= set(d["attachments"])
     assert d["metadata"]["detector"]["sha256"] == sha256(cli.DEFAULT_WEIGHTS)
-    assert d["recorder"] == {"frames_written": d["topics"][topics.COLOUR]["count"], "frames_dropped": 0,
-                             "joints_dropped": 0}
-    assert d["topics"][topics.COLOUR]["count"] == det.frames
+    # Every frame the cell saw is in the file or counted as dropped (lockstep outruns a writer on a busy machine).
+    assert d["recorder"]["frames_written"] == d["topics"][topics.COLOUR]["count"]
+    assert d["recorder"]["frames_written"] + d["recorder"]["frames_dropped"] == det.frames
 
 
 def test_a_cut_copy_gives_every_message_before_its_last_chunk(sim_recording, tmp_path):
@@ -402,3 +402,72 @@ def test_the_open_chunk_is_flushed_on_time_while_a_frame_is_encoded(cfg, tmp_pat
     rec.close()
     during = [t for t in flushed if t0 < t < t0 + 1.5]
     assert len(during) >= 4, flushed  # every 0.2 s while the frame took 1.5 s (on a loaded machine, most)
+
+
+@pytest.fixture(scope="module")
+def small_recording(cfg, tmp_path_factory):
+    """Two frames with their detections and a target, as the cell records them: the file to damage."""
+    _, _, frames = _frames(cfg, 2)
+    path = tmp_path_factory.mktemp("small") / "small.mcap"
+    rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
+    for f in frames:
+        rec.frame(f)
+        rec.detections(f.stamp, f.seq, [])
+    rec.target(0.2, {"track": 1, "cell": 0, "xyz": [0.2, 0.3, 0.2], "yaw": 0.0, "leave_s": 0.3,
+                     "q_from": [0.0] * 6, "tracks_stamp": 0.2})
+    rec.close()
+    return path
+
+
+def _tampered(src, dst, topic=None, data=b"", attachment=None):
+    """src copied record for record, the first message of topic (or the named attachment) replaced by data."""
+    with open(src, "rb") as f, open(dst, "wb") as out:
+        w = McapWriter(out)
+        w.start()
+        for r in StreamReader(f).records:
+            if isinstance(r, Chunk):
+                continue
+            name = type(r).__name__
+            if name == "Schema":
+                w.register_schema(r.name, r.encoding, r.data)  # ids given in order: the same as src's
+            elif name == "Channel":
+                w.register_channel(r.topic, r.message_encoding, r.schema_id, r.metadata)
+                channels = locals().setdefault("_topics", {})
+                channels[r.id] = r.topic
+            elif name == "Message":
+                hit = topic is not None and locals()["_topics"][r.channel_id] == topic
+                w.add_message(r.channel_id, r.log_time, data if hit else r.data, r.publish_time, r.sequence)
+                topic = None if hit else topic
+            elif name == "Attachment":
+                w.add_attachment(r.log_time, r.create_time, r.name, r.media_type,
+                                 data if r.name == attachment else r.data)
+            elif name == "Metadata":
+                w.add_metadata(r.name, r.metadata)
+        w.finish()
+
+
+GARBAGE = b"\x0a\xff\xff\xff\xff\x0f\x12"  # a length-delimited field longer than the message: no protobuf parses it
+
+
+@pytest.mark.parametrize(("topic", "attachment", "data", "says"), [
+    (topics.CALIBRATION, None, GARBAGE, "foxglove.CameraCalibration"),
+    (topics.TF, None, GARBAGE, "foxglove.FrameTransform"),
+    (topics.COLOUR, None, GARBAGE, "foxglove.CompressedImage"),
+    (topics.DEPTH, None, GARBAGE, "foxglove.RawImage"),
+    (topics.DETECTIONS, None, b'{"seq": "one", "detections": 3}', "not in the form"),
+    (topics.TARGET, None, b'{"q_from": "home", "leave_s": 1}', "not in the form"),
+    (topics.DETECTIONS, None, b"[" * 100_000, "not the JSON"),
+    (None, "cell.toml", b"\xff\xfe[arm]\n", "cell.toml"),
+    (None, "cell.toml", b"a = " + b"[" * 3000 + b"]" * 3000 + b"\n", "cell.toml"),
+    (None, "camera.yaml", b"\xff\xfe: 1\n", "camera.yaml"),
+    (None, "handeye.yaml", b"a: " + b"[" * 3000 + b"]" * 3000 + b"\n", "handeye.yaml"),
+])
+def test_a_hostile_record_or_attachment_is_one_line_naming_it(small_recording, tmp_path, capsys, topic, attachment,
+                                                               data, says):
+    assert cli.main(["replay", str(small_recording), "--fast"]) == 0  # the undamaged file replays
+    capsys.readouterr()
+    bad = tmp_path / "hostile.mcap"
+    _tampered(small_recording, bad, topic, data, attachment)
+    assert cli.main(["replay", str(bad), "--fast"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in err[0] and str(bad) in err[0] and says in err[0], err

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from app.files import save_figure
 from app.kinematics.fk import tool_velocity_batch
 from app.kinematics.model import ArmModel
 from app.planning.trajectory import JointTrajectory
@@ -46,5 +47,5 @@ def save(path: str, traj: JointTrajectory, model: ArmModel,
         ax.set_ylabel("best duration (s)")
         ax.set_yscale("log")
         ax.legend()
-    fig.savefig(path, dpi=110)
+    save_figure(path, fig)
     plt.close(fig)

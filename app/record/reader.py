@@ -12,13 +12,16 @@ import json
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+from google.protobuf.message import DecodeError
+from google.protobuf.message import Message as ProtoMessage
 from mcap.exceptions import EndOfFile
 from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 MAGIC = b"\x89MCAP0\r\n"
+T = TypeVar("T", bound=ProtoMessage)
 
 
 class RecordingError(Exception):
@@ -35,18 +38,38 @@ class Recorded:
     log_time: int
     sequence: int
     data: bytes
+    path: str = ""  # the file it came from, for the messages that name it
 
     @property
     def stamp(self) -> float:
         return self.log_time / 1e9
+
+    @property
+    def _where(self) -> str:
+        return f"{self.path + ': ' if self.path else ''}{self.topic} message {self.sequence} at {self.stamp:.3f} s"
 
     def json(self) -> Any:
         """The payload as JSON; RecordingError (one line) where it is not: a damaged or foreign file."""
         try:
             return json.loads(self.data)
         except (ValueError, RecursionError) as e:
-            raise RecordingError(f"{self.topic} message {self.sequence} at {self.stamp:.3f} s: not the JSON "
+            raise RecordingError(f"{self._where}: not the JSON "
                                  f"it should be ({type(e).__name__}); the file is damaged or not the cell's") from None
+
+    def proto(self, cls: type[T]) -> T:
+        """The payload as the protobuf message cls; RecordingError (one line) where it does not parse."""
+        try:
+            return cls.FromString(self.data)
+        except DecodeError:
+            raise RecordingError(f"{self._where}: not the "
+                                 f"{cls.DESCRIPTOR.full_name} it should be; the file is damaged or not the "
+                                 "cell's") from None
+
+    def malformed(self, e: Exception) -> RecordingError:
+        """The error for a payload that parsed but lacks what the cell writes (a key, a type)."""
+        return RecordingError(f"{self._where}: not in the form the "
+                              f"cell records ({type(e).__name__}: {str(e)[:80]}); the file is damaged or not the "
+                              "cell's")
 
 
 @dataclass
@@ -91,7 +114,7 @@ class Recording:
                             continue
                         sc = self.schemas.get(ch.schema_id)
                         yield Recorded(ch.topic, sc.name if sc else "", ch.message_encoding, rec.log_time,
-                                       rec.sequence, rec.data)
+                                       rec.sequence, rec.data, str(self.path))
                     elif isinstance(rec, Channel):
                         self.channels[rec.id] = rec
                     elif isinstance(rec, Schema):

@@ -39,7 +39,7 @@ from app.calibration import CameraInfo
 from app.config import CellConfig, ConfigError, Reader
 from app.perception.frame import Frame
 from app.record import topics
-from app.record.reader import RecordingError
+from app.record.reader import RecordingError, counted
 
 log = logging.getLogger("recorder")
 
@@ -185,8 +185,8 @@ class Recorder:
         self._flusher.join()
         self._closed = True
         if self.frames_dropped or self.joints_dropped:
-            log.warning("recording: %d frames and %d joint samples dropped (the disk was too slow)",
-                        self.frames_dropped, self.joints_dropped)
+            log.warning("recording: %s and %s dropped (the disk was too slow)",
+                        counted(self.frames_dropped, "frame"), counted(self.joints_dropped, "joint sample"))
 
     # The recorder's thread.
     def _run(self) -> None:

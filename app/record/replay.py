@@ -22,7 +22,6 @@ from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
-from google.protobuf.message import DecodeError
 
 from app import calibration, config
 from app.calibration import CameraInfo
@@ -35,16 +34,17 @@ from app.record.reader import Recorded, Recording, RecordingError, counted
 IOU_SAME = 0.5  # a replayed and a recorded box of one class overlapping this much are the same object
 
 
-def _camera(msg: CameraCalibration) -> CameraInfo:
+def _camera(m: Recorded) -> CameraInfo:
+    msg = m.proto(CameraCalibration)
+    if len(msg.K) != 9 or msg.width <= 0 or msg.height <= 0 or not np.all(np.isfinite(msg.K)) \
+            or not np.all(np.isfinite(msg.D)):
+        raise m.malformed(ValueError(f"a calibration of {msg.width}x{msg.height} px with {len(msg.K)} K values"))
     return CameraInfo(int(msg.width), int(msg.height), np.array(msg.K, dtype=float).reshape(3, 3),
                       np.array(msg.D, dtype=float), "recorded")
 
 
 def _decode_frame(path: Path, colour: Recorded, depth: Recorded) -> Frame:
-    try:
-        c, d = CompressedImage.FromString(colour.data), RawImage.FromString(depth.data)
-    except DecodeError:
-        raise RecordingError(f"{path}: frame {colour.sequence}: not a foxglove image message") from None
+    c, d = colour.proto(CompressedImage), depth.proto(RawImage)
     bgr = cv2.imdecode(np.frombuffer(c.data, dtype=np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise RecordingError(f"{path}: frame {colour.sequence}: the {c.format or 'colour'} image does not decode")
@@ -64,7 +64,7 @@ class ReplaySource:
         self.camera: CameraInfo | None = None
         head = self.recording.messages([topics.CALIBRATION])
         for m in head:
-            self.camera = _camera(CameraCalibration.FromString(m.data))
+            self.camera = _camera(m)
             break
         head.close()
         if self.camera is None:
@@ -99,6 +99,36 @@ class _Context:
     stats: dict[str, Any] = field(default_factory=dict)
 
 
+def _is(value: Any, kind: Any) -> bool:
+    """value is of kind: a type (bool is no number), a list [kind, n] of n such values, or a list [kind] of any
+    number; a dict kind is a mapping with those keys (a key ending in ? may be absent)."""
+    if isinstance(kind, dict):
+        return isinstance(value, dict) and all((k.rstrip("?") in value and _is(value[k.rstrip("?")], v))
+                                               or (k.endswith("?") and k[:-1] not in value) for k, v in kind.items())
+    if isinstance(kind, list):
+        return isinstance(value, list) and (len(kind) == 1 or len(value) == kind[1]) \
+            and all(_is(v, kind[0]) for v in value)
+    if kind is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    return isinstance(value, kind) and not (kind is int and isinstance(value, bool))
+
+
+_DETECTION = {"cls": int, "box": [float, 4], "grasp": [float, 2]}
+_DETECTIONS = {"seq": int, "detections": [_DETECTION]}
+_TARGET_CHOSEN = {"q_from": [float, 6], "leave_s": float, "tracks_stamp": float, "stamp": float, "track": int,
+                  "xyz": [float, 3]}
+_CUTTING = {"track": int, "outcome": str}
+
+
+def _shaped(m: Recorded, kind: dict, value: Any = None) -> Any:
+    """The message's JSON (or value, already read from it) where it has the form the replay reads, else the
+    one-line RecordingError."""
+    value = m.json() if value is None else value
+    if not _is(value, kind):
+        raise m.malformed(ValueError(f"expected {', '.join(kind) or 'an object'}"))
+    return value
+
+
 def _context(rec: Recording) -> _Context:
     """Everything but the images: configuration, calibration, what the cell detected and chose."""
     cam, T = None, None
@@ -108,23 +138,23 @@ def _context(rec: Recording) -> _Context:
         if m.topic == topics.COLOUR:
             frames += 1
         elif m.topic == topics.CALIBRATION and cam is None:
-            cam = _camera(CameraCalibration.FromString(m.data))
+            cam = _camera(m)
         elif m.topic == topics.TF and T is None:
-            tf = FrameTransform.FromString(m.data)
+            tf = m.proto(FrameTransform)
             if (tf.parent_frame_id, tf.child_frame_id) == (topics.BASE_FRAME, topics.CAMERA_FRAME):
                 T = np.eye(4)
                 r = tf.rotation
                 T[:3, :3] = calibration.quat_to_matrix(np.array([r.x, r.y, r.z, r.w]))
                 T[:3, 3] = [tf.translation.x, tf.translation.y, tf.translation.z]
         elif m.topic == topics.DETECTIONS:
-            d = m.json()
-            dets[int(d["seq"])] = d["detections"]
+            d = _shaped(m, _DETECTIONS)
+            dets[d["seq"]] = d["detections"]
         elif m.topic == topics.TARGET:
-            targets.append(m.json())
+            targets.append(_shaped(m, _TARGET_CHOSEN if "q_from" in (t := _shaped(m, {})) else {}, t))
         elif m.topic == topics.CUTTING:
-            cuttings.append(m.json())
+            cuttings.append(_shaped(m, _CUTTING))
         elif m.topic == topics.STATS:
-            stats = m.json()
+            stats = _shaped(m, {"frames_dropped?": int})
     if frames == 0:
         seen = ", ".join(sorted({c.topic for c in rec.channels.values()})) or "none"
         raise RecordingError(f"{rec.path}: no camera frames ({topics.COLOUR}) to replay; its topics: {seen}")
