@@ -56,6 +56,7 @@ class BeltConfig:
     pick_x: tuple[float, float]
     pick_y: tuple[float, float]
     speed: float
+    ramp_s: float = 0.2  # s from standing to full speed and back, when its valve switches
 
 
 @dataclass(frozen=True)
@@ -283,6 +284,7 @@ def parse(table: dict[str, Any], path: Path | str = "<memory>", strict: bool = T
             pick_x=belt.interval("pick_x"),
             pick_y=belt.interval("pick_y"),
             speed=belt.number("speed", nonneg=True),
+            ramp_s=belt.number("ramp_s", nonneg=True) if belt.has("ramp_s") else BeltConfig.ramp_s,
         ),
         tray=TrayConfig(
             origin=tray.vector("origin", 3),

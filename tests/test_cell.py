@@ -20,6 +20,11 @@ def detector():
     return Detector.open(DEFAULT_WEIGHTS)
 
 
+# Cuttings laid a length apart, as in the paper's whole-machine experiment: one in the pick zone at a time, so
+# a miss is gone for again before any other.
+SPACED = (0.16, 0.18)
+
+
 @pytest.fixture(scope="module")
 def short_run(detector, tmp_path_factory):
     return cell.run(config.load(), detector, cell.SimConfig(cuttings=2, seed=3), tmp_path_factory.mktemp("a"),
@@ -100,7 +105,8 @@ def test_pause_holds_between_cuttings_and_a_full_tray_waits_for_tray_replaced(de
 
 def test_a_grasp_that_closes_on_nothing_is_counted_the_jaws_rise_clear_and_the_cell_goes_on(detector, tmp_path):
     # A finger pushes every cutting aside as the jaws close: each grasp, and each second try, closes on nothing.
-    c = cell.TwinRun(config.load(), detector, cell.SimConfig(cuttings=2, seed=0, nudge_probability=1.0), tmp_path)
+    c = cell.TwinRun(config.load(), detector, cell.SimConfig(cuttings=2, seed=0, nudge_probability=1.0,
+                                                             feed_gap=SPACED), tmp_path)
     played = []
     play = c.arm.play
     c.arm.play = lambda traj: (played.append((len(c.cycle.records), traj)), play(traj))[1]
@@ -126,7 +132,8 @@ def test_a_grasp_that_closes_on_nothing_is_counted_the_jaws_rise_clear_and_the_c
 
 
 def test_a_cutting_pushed_aside_by_the_jaws_is_found_again_and_stuck(detector, tmp_path):
-    c = cell.TwinRun(config.load(), detector, cell.SimConfig(cuttings=2, seed=0, nudge_probability=1.0), tmp_path)
+    c = cell.TwinRun(config.load(), detector, cell.SimConfig(cuttings=2, seed=0, nudge_probability=1.0,
+                                                             feed_gap=SPACED), tmp_path)
     try:
         c.start()
         assert _until(c, lambda: len(c.cycle.records) == 1, 30.0)  # the first grasp pushed it aside
@@ -139,3 +146,39 @@ def test_a_cutting_pushed_aside_by_the_jaws_is_found_again_and_stuck(detector, t
     assert [r.outcome for r in recs] == ["missed", "planted", "planted"] and recs[0].track == recs[1].track
     assert rep["handled"] == 2 and rep["planted"] == 2 and rep["missed_pct"] == 0.0 and rep["retried"] == 1
     assert rep["depth_ok_pct"] == 100.0
+
+
+def test_the_cell_holds_the_belt_for_a_cutting_it_cannot_reach_in_time_and_none_passes_unpicked(detector, tmp_path):
+    # Cuttings laid closer than the arm takes them: the belt is the buffer, and the cell runs it.
+    sc = cell.SimConfig(cuttings=4, seed=1, feed_gap=(0.12, 0.12))
+    c = cell.TwinRun(config.load(), detector, sc, tmp_path)
+    stood = []
+    try:
+        c.start()
+        while not c.done() and c.t < 60.0:
+            c.step()
+            if not c.cycle.belt.commanded(c.t):
+                stood.append(c.t)
+        rep = c.report()
+    finally:
+        c.close()
+    assert rep["belt_stops"] >= 1 and len(stood) * 0.004 > 0.5  # it stood, for more than half a second
+    assert rep["handled"] == 4 and rep["planted"] == 4 and rep["missed_pct"] == 0.0
+    assert rep["passed_unpicked"] == 0 and rep["refused"] == {}
+    assert max(rep["grasp_err_mm"].values()) < 3.0  # through the stops and starts: within the jaws' margin
+
+
+def test_a_cutting_the_cell_refuses_rides_off_the_belt_and_the_report_says_why(detector, tmp_path):
+    cfg = config.load()
+    c = cell.TwinRun(cfg, detector, cell.SimConfig(cuttings=2, seed=2, feed_gap=(0.16, 0.16)), tmp_path)
+    w = c.world
+    first = max(w.on_belt, key=lambda p: p.x)  # the most downstream: laid beyond the pick zone's far side
+    w.on_belt[w.on_belt.index(first)] = replace(first, y=first.y + (cfg.belt.pick_y[1] - cfg.belt.pick_y[0]))
+    try:
+        c.start()
+        assert _until(c, lambda: c.done() and c.plant.passed(c.plant.world_time()) >= 1, 90.0)
+        rep = c.report()
+    finally:
+        c.close()
+    assert rep["passed_unpicked"] == 1 and rep["refused"] == {"outside the pick zone": 1}
+    assert rep["planted"] == 2

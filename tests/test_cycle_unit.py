@@ -13,6 +13,7 @@ import pytest
 from app.cell.assembly import make_cycle
 from app.cell.cycle import Phase
 from app.cell.traybook import EMPTY, PLANTED, RESERVED, TrayBook
+from app.perception.belt import BeltTimeline
 from app.perception.tracker import TrackState
 from app.sim.cell import shipped_calibration
 
@@ -51,9 +52,10 @@ class FakeArm:
 
 
 class FakeTracks:
-    """Cuttings on a belt at 50 mm/s, each known to a fraction of a millimetre."""
+    """Cuttings on a belt at 50 mm/s while it runs, each known to a fraction of a millimetre."""
 
     def __init__(self, xs: list[float], y: float, z: float, stem: float) -> None:
+        self.belt = BeltTimeline(0.2, running=False)
         cov = np.diag([1e-8, 1e-8, 1e-8, 1e-8])
         self._tracks = {i: TrackState(i, 0.0, np.array([x, y]), np.array([0.05, 0.0]), 0.0, 0.01, cov, 10, 0,
                                       True, z, stem) for i, x in enumerate(xs)}
@@ -63,13 +65,14 @@ class FakeTracks:
     def tracks(self) -> list[TrackState]:
         return list(self._tracks.values())
 
-    def predict(self, ident: int, stamp: float) -> TrackState:
+    def predict(self, ident: int, stamp: float, belt: BeltTimeline | None = None) -> TrackState:
         t = self._tracks[ident]
-        return replace(t, stamp=stamp, xy=t.xy + t.velocity * (stamp - t.stamp))
+        return replace(t, stamp=stamp, xy=t.xy + t.velocity * (belt or self.belt).travel(t.stamp, stamp))
 
-    def retire(self, ident: int) -> None:
+    def retire(self, ident: int) -> list[int]:
         self.retired.append(ident)
         del self._tracks[ident]
+        return [ident]
 
     def disturb(self, ident: int) -> None:
         self.disturbed.append(ident)

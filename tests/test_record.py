@@ -189,12 +189,13 @@ def test_replay_reproduces_the_recorded_detections_and_targets(sim_recording):
 
 
 def test_a_replay_goes_for_a_missed_cutting_again_as_the_cell_did(cfg, tmp_path):
-    # The jaws push the cutting aside at the first grasp, and the cell goes for it again and sticks it.
+    # The jaws push the cutting aside at the first grasp, and the cell goes for it again and sticks it (the
+    # cuttings laid a length apart: the next is not in the pick zone yet).
     path = tmp_path / "retry.mcap"
     det = PixelKeyedDetector()
     rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
-    cell = sim_cell.TwinRun(cfg, det, sim_cell.SimConfig(cuttings=2, seed=4, nudge_probability=1.0), tmp_path / "w",
-                            sink=rec)
+    cell = sim_cell.TwinRun(cfg, det, sim_cell.SimConfig(cuttings=2, seed=4, nudge_probability=1.0,
+                                                            feed_gap=(0.16, 0.18)), tmp_path / "w", sink=rec)
     det.watch(cell.camera)
     cell.start()
     try:

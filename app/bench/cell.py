@@ -11,6 +11,7 @@ import tempfile
 from pathlib import Path
 
 from app import config
+from app.sim import cell
 
 
 def main(argv: list[str], config_path: str | None = None) -> int:
@@ -20,14 +21,25 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     p.add_argument("--disordered", action="store_true")
     p.add_argument("--weights", default=None)
     p.add_argument("--threaded", action="store_true", help="the service's threads in real time, not lockstep")
+    p.add_argument("--feed-gap", default=None, metavar="LO,HI",
+                   help="m from one cutting's petiole to the next's as the twin's feeder lays them (default 0.08,0.16)")
     args = p.parse_args(argv)
-    from app.sim import cell
+    gap = cell.SimConfig.feed_gap
+    if args.feed_gap:
+        try:
+            lo, hi = (float(v) for v in args.feed_gap.split(","))
+        except ValueError:
+            p.error("--feed-gap: two numbers, LO,HI (m)")
+        if not 0 < lo <= hi:
+            p.error("--feed-gap: 0 < LO <= HI")
+        gap = (lo, hi)
     from app.usage import open_detector
 
     cfg = config.load(config_path)
     det = open_detector(args.weights)
     with tempfile.TemporaryDirectory() as tmp:
-        rep = cell.run(cfg, det, cell.SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered),
+        rep = cell.run(cfg, det, cell.SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered,
+                                              feed_gap=gap),
                        Path(tmp), progress=False, threaded=args.threaded)
     print(json.dumps(rep))
     return 0

@@ -36,6 +36,7 @@ from app.config import CellConfig, ConfigError
 from app.kinematics.fk import fk
 from app.kinematics.model import ArmModel
 from app.names import Named
+from app.perception.belt import BeltTimeline
 from app.perception.tracker import TrackState
 from app.planning import planner
 from app.planning.collision import CellGeometry
@@ -97,11 +98,13 @@ class Arm(Protocol):
 
 
 class Tracks(Protocol):
+    belt: BeltTimeline  # the belt's commands: the cycle's to send, the tracks' to move by
+
     def tracks(self) -> list[TrackState]: ...
 
-    def predict(self, ident: int, stamp: float) -> TrackState: ...
+    def predict(self, ident: int, stamp: float, belt: BeltTimeline | None = None) -> TrackState: ...
 
-    def retire(self, ident: int) -> None: ...
+    def retire(self, ident: int) -> list[int]: ...
 
     def disturb(self, ident: int) -> None: ...
 
@@ -121,6 +124,12 @@ class CycleConfig:
     plan_compute_s: float = 0.05  # s a choice and its plan take on the target device, when made at the start
     intercept_iterations: int = 3
     retries: int = 1  # a cutting the jaws closed beside is gone for again this often, while it is a target
+    # s the belt stands for a cutting in the pick zone that is no target yet (a miss being found again, a track
+    # still uncertain) before it runs on and lets that cutting go
+    hold_s: float = 2.0
+    # Where the belt holds a target the arm cannot be at in time: this share of the pick zone's length from its
+    # upstream end (in the middle the camera sees it best and the arm reaches it soonest).
+    hold_at: float = 0.5
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> CycleConfig:
@@ -134,11 +143,15 @@ class CycleConfig:
             raise ConfigError(cfg.path, "motion.planner", f"one of {', '.join(planner.CELL_PLANNERS)}", method)
         method = CellPlanner(method)
         kw: dict = {"method": method}
-        for key in ("lift", "approach", "retract", "close_s", "open_s", "push_s"):
+        for key in ("lift", "approach", "retract", "close_s", "open_s", "push_s", "hold_s"):
             if r.has(key):
                 kw[key] = r.number(key, positive=True)
         if r.has("retries"):
             kw["retries"] = r.integer("retries", minimum=0)
+        if r.has("hold_at"):
+            kw["hold_at"] = r.number("hold_at", nonneg=True)
+            if kw["hold_at"] > 1:
+                raise ConfigError(cfg.path, "motion.hold_at", "a share of the pick zone, 0 to 1", kw["hold_at"])
         return cls(**kw)
 
 
@@ -161,7 +174,10 @@ class CuttingRecord:
     rank_s: float = math.nan  # s computing the transfer's candidates, while the arm went for the cutting
     tracks_stamp: float = math.nan  # stamp of the newest frame in the tracks when the jaws closed
     retry: bool = False  # missed, and to be gone for again (its track disturbed, a target once more)
+    # s: per leg (approach, transfer) the longer of the joints' rest-to-rest time and the TCP's straight line at
+    # its speed limit, plus the valves' times; lower_bound_joint_s counts the joints alone
     lower_bound_s: float = math.nan
+    lower_bound_joint_s: float = math.nan
 
 
 class Cycle:
@@ -173,6 +189,17 @@ class Cycle:
         self.geometry = geometry or CellGeometry(cfg, model)
         self.motion = Motion(model, self.geometry, self.cc.method)
         self.targets = Targets(cfg, self.cc, self.motion, tracks)
+        # The belt's commands, shared with the tracks; a cycle that only plans transfers has no tracks.
+        self.belt: BeltTimeline = tracks.belt if tracks is not None else BeltTimeline(0.0, running=True)
+        self._belt_on = False  # what the belt's valve was last told
+        self._stood_since: float | None = None  # the belt stands for a cutting that is no target yet
+        # Tracks that left the pick zone untaken, and why the cell refused each (the report's `refused`).
+        self.left: dict[int, str] = {}
+        self._last_seen: dict[int, float] = {}
+        self._gone: set[int] = set()  # tracks whose cutting the gripper took
+        self._real: set[int] = set()  # tracks once confirmed: cuttings (an unconfirmed one may be a leaf's glint)
+        self._scan_at = 0.0
+        self.belt_stops = 0  # times the cell stopped the belt to hold a target (or to stop)
         self.transfers = Transfers(cfg, self.cc, self.motion)
         self.sink = sink or NullSink()
         self._now = 0.0
@@ -216,7 +243,7 @@ class Cycle:
                 return
             self.state, self.phase = HOMING, Phase.HOMING
             self._go(home, now)
-            self.arm.set_valve("belt", True)
+            self._belt_now(now, True)
             log.info("start: homing")
 
     def pause(self) -> None:
@@ -270,9 +297,16 @@ class Cycle:
                 self.book.release(self._cur_cell)
             self._state = FAULT
             self.sink.state(now, FAULT, cause)
+            self.belt.command(now, False)  # the controlled stop stopped it
+            self._belt_on = False
             log.error("fault: %s", cause)
             return
-        if self.state in (IDLE, FAULT) or self.arm.busy():
+        if self.state in (IDLE, FAULT):
+            return
+        self._belt_due(now)
+        if now >= self._scan_at:
+            self._scan_left(now)
+        if self.arm.busy():
             return
         if self.phase == Phase.HOMING:  # homed; a stop while homing ends here too, not in a phase it never leaves
             if self.state == HOMING:
@@ -284,7 +318,7 @@ class Cycle:
                 return
             if self.state == STOPPING:
                 self.state, self.phase = IDLE, Phase.NONE
-                self.arm.set_valve("belt", False)
+                self._belt_now(now, False)
                 log.info("stopped")
                 return
             self._start_cutting(now)
@@ -309,6 +343,53 @@ class Cycle:
         elif self.phase == Phase.OPENING and now >= self._deadline:
             self.arm.set_valve("push", False)
             self._finish(now)
+
+    # The belt.
+    def _belt_now(self, now: float, running: bool) -> None:
+        """Run (or stop) the belt from now on, whatever was scheduled."""
+        self.belt.command(now, running)
+        self._belt_due(now)
+
+    def _belt_due(self, now: float) -> None:
+        """The belt's valve as its timeline says now (a stop scheduled with a target falls due here)."""
+        want = self.belt.commanded(now + 0.5 * self.model_period)
+        if want != self._belt_on:
+            self.arm.set_valve("belt", want)
+            self._belt_on = want
+            self.belt.command(now, want)  # when it switched, to the control period
+            if want:
+                self._stood_since = None
+            else:
+                self.belt_stops += 1
+
+    def _belt_idle(self, now: float) -> None:
+        """No target: a standing belt runs again, unless a cutting in the pick zone that is no target yet
+        (found again after a miss, still uncertain) has had less than hold_s to become one."""
+        if self.belt.commanded(now) or self.belt.scheduled(now):
+            self._stood_since = None
+            return
+        bx = self.cfg.belt.pick_x
+        waiting = any(bx[0] <= t.xy[0] <= bx[1] for t in self.tracker.tracks() if t.ident not in self._taken)
+        self._stood_since = now if self._stood_since is None else self._stood_since
+        if not waiting or now - self._stood_since >= self.cc.hold_s:
+            log.info("belt runs: %s", "a cutting in the zone stayed no target" if waiting else "no target in the zone")
+            self._belt_now(now, True)
+
+    def _scan_left(self, now: float) -> None:
+        """Tracks gone past the pick zone untaken (or lost beyond its end): counted with why they were refused."""
+        self._scan_at = now + 0.1
+        end = self.cfg.belt.pick_x[1]
+        tracks = self.tracker.tracks()
+        self._real.update(t.ident for t in tracks if t.confirmed)
+        seen = {t.ident: float(t.xy[0]) for t in tracks}
+        for ident, x in list(self._last_seen.items()):
+            if ident in self._taken or ident in self._gone or ident in self.left or ident not in self._real:
+                continue
+            if (ident in seen and seen[ident] > end + 0.01) or (ident not in seen and x > end - 0.03):
+                why = self.targets.refused.get(ident, "not reached in time")
+                self.left[ident] = why
+                log.info("cutting (track %d) left the pick zone unstuck: %s", ident, why)
+        self._last_seen = seen
 
     def _start_cutting(self, now: float) -> None:
         q_from = self.arm.joints()
@@ -340,6 +421,10 @@ class Cycle:
                 self._retry_at = now + 0.1
             self.phase = Phase.WAIT
             self.waiting = "" if self._next is not None else "no target"
+            if self._next is None:
+                self._belt_idle(now)
+            else:
+                self._schedule_belt(self._next)
             return
         self.waiting = ""
         t = nxt.track
@@ -364,7 +449,8 @@ class Cycle:
         self.sink.target(now, {"track": t.ident, "cell": cell, "xyz": nxt.xyz.tolist(), "yaw": float(t.yaw),
                                "arrive_s": now + nxt.traj.duration, "stem_length": nxt.stem_length,
                                # what the choice was made from, for a replay to ask it again
-                               "leave_s": nxt.t_leave, "q_from": nxt.q_from.tolist(), "tracks_stamp": t.stamp})
+                               "leave_s": nxt.t_leave, "q_from": nxt.q_from.tolist(), "tracks_stamp": t.stamp,
+                               "chosen_s": nxt.t_chosen})
 
     def _grasped(self, now: float) -> None:
         rec = self._cur
@@ -387,7 +473,10 @@ class Cycle:
             self.phase = Phase.RELEASED
             return
         # The cutting is off the belt: one laid where it lay (a belt standing still) is another cutting.
-        self.tracker.retire(rec.track)
+        # Its other petioles (leaf pairs up the stem) rise with it: not cuttings leaving the zone untaken.
+        self._gone.update(self.tracker.retire(rec.track))
+        # The arm is ready for the next: the belt brings it (a stop scheduled for this one is taken back).
+        self._belt_now(now, True)
         c = self.cc
         found = self.transfer(q, rec.cell, rec.stem_length)
         self._ranked = None
@@ -399,10 +488,7 @@ class Cycle:
         traj, ps, rec.inclination, rec.turn = found
         rec.plan_s.append(ps)
         q_i = traj.sample(traj.duration)[0]
-        rec.lower_bound_s = (planner.rest_to_rest_time(self._cur_lb_from, q, self.model.max_velocity,
-                                               self.model.max_acceleration)
-                             + planner.rest_to_rest_time(q, q_i, self.model.max_velocity, self.model.max_acceleration)
-                             + c.close_s + c.push_s + c.open_s)
+        rec.lower_bound_s, rec.lower_bound_joint_s = self._lower_bound(self._cur_lb_from, q, q_i)
         self._go(traj, now)
         self.phase = Phase.TRANSFER
         # While the cutting travels: the next target, planned from the insertion pose onwards.
@@ -410,6 +496,26 @@ class Cycle:
         # of slack make sure the plan waits for the arm, never the arm for a plan already stale.
         self._next = self.choose(now, q_i, now + traj.duration + c.push_s + c.open_s + 4 * self.model_period)
         self._next_fresh = False
+        if self._next is not None:
+            self._schedule_belt(self._next)
+
+    def _schedule_belt(self, choice: Choice) -> None:
+        """The stop the choice was planned with, on the belt's timeline: the valve follows when it falls due."""
+        if choice.belt_stop is not None:
+            self.belt.command(choice.belt_stop, False)
+
+    def _lower_bound(self, q_from: np.ndarray, q_grasp: np.ndarray, q_insert: np.ndarray) -> tuple[float, float]:
+        """(with the TCP limit, joints only): per leg the longer of the joints' rest-to-rest time and the TCP's
+        straight line between the leg's ends at max_tcp_speed, plus the close, push and open times."""
+        m, c = self.model, self.cc
+        valves = c.close_s + c.push_s + c.open_s
+        joint = tcp = 0.0
+        for a, b in ((q_from, q_grasp), (q_grasp, q_insert)):
+            t_joint = planner.rest_to_rest_time(a, b, m.max_velocity, m.max_acceleration)
+            line = float(np.linalg.norm(fk(m, b)[:3, 3] - fk(m, a)[:3, 3]))
+            joint += t_joint
+            tcp += max(t_joint, line / m.max_tcp_speed)
+        return tcp + valves, joint + valves
 
     def _finish(self, now: float) -> None:
         rec = self._cur

@@ -31,11 +31,14 @@ ROWS = [
     ("insertion error |ΔY| (mm)", "insert_err_mm", "y"),
     ("insertion error |ΔZ| (mm)", "insert_err_mm", "z"),
     ("depth qualified (%)", "depth_ok_pct", None),
+    ("  cell's depth error, mean (mm)", "depth_err_cell_mm", "mean"),
+    ("  cell's depth error, σ (mm)", "depth_err_cell_mm", "sigma"),
     ("verticality (%)", "vertical_ok_pct", None),
     ("missed (%)", "missed_pct", None),
     ("root damage (%)", "damage_pct", None),
     ("cuttings per hour", "per_hour", None),
     ("lower bound per cutting (s)", "lower_bound_s", None),
+    ("  joints only (s)", "lower_bound_joint_s", None),
 ]
 
 
@@ -57,11 +60,13 @@ def table(report: dict, title: str = "simulated cell") -> str:
     lines.append(f"{'cuttings handled / planted':34} {'':>9} {handled:>4}/{planted:<4}")
     if "passed_unpicked" in report:
         lines.append(f"{'left the belt unstuck':34} {'':>9} {report['passed_unpicked']:>9}")
+    for why, n in sorted(report.get("refused", {}).items()):
+        lines.append(f"{'  refused: ' + why:34} {'':>9} {n:>9}")
     return "\n".join(lines)
 
 
 def figures(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, t_end: float,
-            passed: int = 0) -> dict:
+            passed: int = 0, refused: dict[int, str] | None = None) -> dict:
     """The cell's figures from its cutting records and, per insertion, what the medium got (the twin's truth:
     depth, inclination, damage, where the cut end went); t_end is the run's length in the plant's time."""
     # Per cutting, its last attempt: one missed and then gone for again and stuck is stuck.
@@ -72,10 +77,12 @@ def figures(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, 
     ends = [r.t_end for r in done]
     cycles = np.diff([records[0].t_start, *ends]) if done else np.array([])
     depth_ok = [stuck_r["depth_ok"] for stuck_r in results]
+    cell_err = [r["depth_cell_m"] - cfg.insertion.depth for r in results if "depth_cell_m" in r]
     vert_ok = [stuck_r["vertical_ok"] for stuck_r in results]
     damaged = [stuck_r["damaged"] for stuck_r in results]
     grasp_err = np.array([[abs(a) for a in r["grasp_error"]] for r in results]) if results else np.zeros((0, 3))
     lb = [r.lower_bound_s for r in done if math.isfinite(r.lower_bound_s)]
+    lb_joint = [r.lower_bound_joint_s for r in done if math.isfinite(r.lower_bound_joint_s)]
     # Insertion error: where the cut end went against the nearest cell centre at the configured depth.
     cells = layout.tray_cells(cfg)
     ins_err = []
@@ -103,13 +110,20 @@ def figures(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, 
         "damage_pct": 100.0 * float(np.mean(damaged)) if damaged else math.nan,
         "per_hour": 3600.0 / cycle_s if cycle_s and math.isfinite(cycle_s) else 0.0,
         "lower_bound_s": float(np.mean(lb)) if lb else math.nan,
+        "lower_bound_joint_s": float(np.mean(lb_joint)) if lb_joint else math.nan,
         "planted": len(done),
         "handled": n,
         "retried": sum(k > 1 for k in tries.values()),  # cuttings gone for again after a miss
         # Cuttings that left the belt without reaching the tray: off its end, or taken away by hand from a
         # stopped belt; the ones never gone for and the ones whose grasp missed.
         "passed_unpicked": passed,
+        # The cuttings the cell let go past the pick zone, by why it refused each (as the cell saw them).
+        "refused": dict(Counter((refused or {}).values())),
         "sim_time_s": t_end,
         "depths_mm": [1000 * r["depth_m"] for r in results],
+        # The cell's own depth error: where its pose put the cut end against the target depth, the medium's
+        # give left out (the twin's truth).
+        "depth_err_cell_mm": {"mean": 1000 * float(np.mean(cell_err)) if cell_err else math.nan,
+                              "sigma": 1000 * float(np.std(cell_err)) if cell_err else math.nan},
     }
     return out

@@ -37,6 +37,10 @@ class Choice:
     xyz: np.ndarray
     q_from: np.ndarray
     t_leave: float
+    # When the belt stops so that the target waits in reach (scheduled on the belt with the choice); None where
+    # the belt is not run any more.
+    belt_stop: float | None = None
+    t_chosen: float = math.nan  # when the choice was made (what the belt had been told by then counts)
 
 
 class Targets:
@@ -45,26 +49,58 @@ class Targets:
     def __init__(self, cfg: CellConfig, cc, motion: Motion, tracks) -> None:
         self.cfg, self.cc, self.motion, self.tracks = cfg, cc, motion, tracks
         self.model = motion.model
+        self.refused: dict[int, str] = {}  # per track, why it was last not chosen
+
+    def hold(self, t: TrackState, now: float):
+        """The belt as it will run if track t is the target: its timeline, with a stop at the latest time that
+        leaves t waiting at the hold point (cc.hold_at of the pick zone's length downstream; further on the camera
+        sees it less well), and that stop's time (None where the belt stops anyway)."""
+        belt = self.tracks.belt.copy()
+        cur = self.tracks.predict(t.ident, now)
+        v = float(cur.velocity[0])
+        if v <= 0 or not belt.commanded(math.inf):  # riding no belt, or the belt stops anyway
+            return belt, None
+        bx = self.cfg.belt.pick_x
+        left = (bx[0] + self.cc.hold_at * (bx[1] - bx[0]) - float(cur.xy[0])) / v  # s at full speed
+        t_stop = belt.stop_for(now, max(0.0, left))
+        if not math.isfinite(t_stop):
+            return belt, None
+        belt.command(t_stop, False)
+        return belt, t_stop
 
     def choose(self, now: float, q_from: np.ndarray, t_leave: float, taken: set[int]) -> Choice | None:
         """The next target and its approach trajectory, leaving q_from at t_leave: the first confirmed,
         certain, reachable track whose intercept lies in the pick zone. A function of the tracks, q_from
         and t_leave only, so a replay asks it again with the recorded ones."""
         bx = self.cfg.belt.pick_x
-        cands = [t for t in self.tracks.tracks()
-                 if t.confirmed and t.ident not in taken and math.isfinite(t.yaw)
-                 and t.yaw_sigma <= self.cc.max_yaw_sigma]
+        cands = []
+        for t in self.tracks.tracks():
+            if t.ident in taken:
+                continue
+            if not t.confirmed:
+                self.refused[t.ident] = "not confirmed"
+            elif not math.isfinite(t.yaw):
+                self.refused[t.ident] = "no stem end seen"
+            elif t.yaw_sigma > self.cc.max_yaw_sigma:
+                self.refused[t.ident] = "yaw uncertain"
+            else:
+                cands.append(t)
         # Most downstream first: it leaves the zone first.
         cands.sort(key=lambda t: -float(t.xy @ np.array([1.0, 0.0])))
         for t in cands:
             # Cheap checks before any planning: in the zone and certain enough a typical approach later.
-            guess = self.tracks.predict(t.ident, t_leave + 1.2)
-            if guess.position_sigma > self.cc.max_sigma or not (bx[0] <= guess.xy[0] <= bx[1]):
-                log.debug("track %d not yet: %.1f mm, x %.3f", t.ident, 1000 * guess.position_sigma, guess.xy[0])
+            belt, _ = self.hold(t, now)
+            guess = self.tracks.predict(t.ident, t_leave + 1.2, belt)
+            if guess.position_sigma > self.cc.max_sigma:
+                self.refused[t.ident] = "position uncertain"
+                continue
+            if not (bx[0] <= guess.xy[0] <= bx[1]):
+                log.debug("track %d not yet: x %.3f", t.ident, guess.xy[0])
                 continue
             try:
                 return self.intercept(t, q_from, t_leave, now)
             except PlanningError as e:  # out of the zone, uncertain, out of reach or limits, no clear way
+                self.refused[t.ident] = str(e).split(":")[0]
                 log.debug("track %d refused: %s", t.ident, e)
         return None
 
@@ -73,10 +109,11 @@ class Targets:
         lies outside the pick zone or is not certain enough)."""
         bx, by = self.cfg.belt.pick_x, self.cfg.belt.pick_y
         c = self.cc
+        belt, t_stop = self.hold(t, now)
         arrive = t_leave + 1.5
         total_plan = 0.0
         for _ in range(c.intercept_iterations):
-            pred = self.tracks.predict(t.ident, arrive)
+            pred = self.tracks.predict(t.ident, arrive, belt)
             if pred.position_sigma > c.max_sigma:
                 raise Refused(f"uncertain: {1000 * pred.position_sigma:.1f} mm at +{arrive - now:.2f} s")
             if not (bx[0] <= pred.xy[0] <= bx[1] and by[0] <= pred.xy[1] <= by[1]):
@@ -87,7 +124,8 @@ class Targets:
             total_plan += ps
             arrive = t_leave + traj.duration
         length = t.stem_length if math.isfinite(t.stem_length) else self.cfg.insertion.grip_to_stem_end
-        return Choice(t, traj, total_plan, length, xyz, q_from, t_leave)
+        return Choice(t, traj, total_plan, length, xyz, q_from, t_leave,
+                      t_stop if t_stop is not None and t_stop < arrive else None, now)
 
     def approach(self, q_from: np.ndarray, grasp: np.ndarray) -> tuple[JointTrajectory, float]:
         """From the insertion pose up along the stem (from an empty grasp straight up), over the target and down

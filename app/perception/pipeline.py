@@ -18,6 +18,7 @@ import numpy as np
 
 from app.calibration import CameraInfo
 from app.config import CellConfig
+from app.perception.belt import BeltTimeline
 from app.perception.frame import Frame
 from app.perception.localize import CuttingObservation, Localizer, LocalizerConfig
 from app.perception.source import CameraError, FrameSource
@@ -35,8 +36,9 @@ def localizer(cfg: CellConfig, camera: CameraInfo, T_base_camera: np.ndarray) ->
 
 
 def tracker(cfg: CellConfig) -> Tracker:
-    """The tracker as the cell configures it: the belt's speed as its velocity prior."""
-    return Tracker(TrackerConfig(belt_speed_prior=cfg.belt.speed))
+    """The tracker as the cell configures it: the belt's speed as its velocity prior, the belt standing until
+    the cell runs it (its timeline is the cycle's to command)."""
+    return Tracker(TrackerConfig(belt_speed_prior=cfg.belt.speed), BeltTimeline(cfg.belt.ramp_s, running=False))
 
 
 @dataclass(frozen=True)

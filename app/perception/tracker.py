@@ -2,6 +2,10 @@
 yaw smoothed on the circle, association by the Hungarian method on gated Mahalanobis distances, birth,
 confirmation after a few hits, deletion after misses, the belt's speed from the confirmed tracks, and
 prediction of any track to a future time (where the cutting will be when the gripper arrives).
+
+The cell runs the belt, so a track moves by its full-speed velocity times the belt's travel (app.perception.
+belt): nothing while the belt stands, a known ramp as it starts and stops. Its velocity state is the belt's
+full speed throughout, and a track stays as certain through a stop as the belt is still.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
 
+from app.perception.belt import BeltTimeline
 from app.perception.localize import CuttingObservation
 
 
@@ -33,12 +38,13 @@ class TrackerConfig:
     max_misses: int = 8
     yaw_window: int = 15  # frames of yaw kept per track
     yaw_inlier: float = 0.26  # rad (15°) from the samples' median: farther is a wrong pairing
+    same_stem_length: float = 0.09  # m up the stem from a petiole where another petiole is of the same cutting
 
 
 @dataclass(frozen=True)
 class TrackState:
-    """A track at one time: position (m), velocity (m/s), yaw (rad, petiole → cut end; NaN unknown),
-    covariance of (x, y, vx, vy)."""
+    """A track at one time: position (m), velocity at the belt's full speed (m/s), yaw (rad, petiole → cut end;
+    NaN unknown), covariance of (x, y, vx, vy)."""
 
     ident: int
     stamp: float
@@ -94,8 +100,11 @@ def _robust_yaw(samples: list[float], frame_sigma: float, inlier: float) -> tupl
 class Tracker:
     """State where the world has state: the tracks. Feed it each frame's observations with `update`."""
 
-    def __init__(self, cfg: TrackerConfig | None = None) -> None:
+    def __init__(self, cfg: TrackerConfig | None = None, belt: BeltTimeline | None = None) -> None:
+        """belt: the belt's commands as the cell sends them (shared with the cycle); a belt always running
+        where None."""
         self.cfg = cfg or TrackerConfig()
+        self.belt = belt if belt is not None else BeltTimeline(0.0, running=True)
         self._tracks: list[_Track] = []
         self._next = 1
         self._stamp: float | None = None
@@ -113,7 +122,10 @@ class Tracker:
         kf.P[2:, 2:] = cov_v
         return kf
 
-    def _predict(self, kf: KalmanFilter, dt: float) -> None:
+    def _predict(self, kf: KalmanFilter, t0: float, t1: float, belt: BeltTimeline | None = None) -> None:
+        """kf from t0 to t1: moved by the belt's travel (s at full speed) between them, its uncertainty grown
+        with that travel (a standing belt carries nothing, and nothing drifts)."""
+        dt = (belt or self.belt).travel(t0, t1) if t1 > t0 else 0.0
         if dt <= 0:
             return
         kf.F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1.0]])
@@ -158,9 +170,10 @@ class Tracker:
     def update(self, observations: list[CuttingObservation], stamp: float) -> list[TrackState]:
         """Advance every track to `stamp`, associate, correct, give birth and delete. Returns all tracks."""
         for t in self._tracks:
-            self._predict(t.kf, stamp - t.stamp)
+            self._predict(t.kf, t.stamp, stamp)
             t.stamp = stamp
         self._stamp = stamp
+        self.belt.forget_before(stamp)  # every track is at stamp now
         n_t, n_o = len(self._tracks), len(observations)
         matched_t, matched_o = set(), set()
         if n_t and n_o:
@@ -215,13 +228,26 @@ class Tracker:
     def tracks(self) -> list[TrackState]:
         return [self._state(t, t.kf.x, t.kf.P, t.stamp) for t in self._tracks if not t.retired]
 
-    def retire(self, ident: int) -> None:
+    def retire(self, ident: int) -> list[int]:
         """The gripper took track `ident`'s cutting. The track no longer shows, but it keeps what is seen of
         the cutting as it rises with the jaws (no new track is born on it) until a frame misses it; what is
-        seen where it lay after that is a new cutting, not this one come back."""
-        for t in self._tracks:
-            if t.ident == ident:
-                t.retired = True
+        seen where it lay after that is a new cutting, not this one come back. Returns the tracks retired (it,
+        and any other petiole of its cutting)."""
+        gone = [t for t in self._tracks if t.ident == ident]
+        out = [t.ident for t in gone]
+        for t in gone:
+            t.retired = True
+            if not math.isfinite(t.yaw):
+                continue
+            # Another petiole of this cutting (a leaf pair further up its stem) rises with it: gone too.
+            d = np.array([math.cos(t.yaw), math.sin(t.yaw)])  # towards the cut end
+            for u in self._tracks:
+                r = u.kf.x[:2] - t.kf.x[:2]
+                along, across = float(r @ d), float(r[0] * d[1] - r[1] * d[0])
+                if u is not t and -self.cfg.same_stem_length <= along <= 0.0 and abs(across) <= self.cfg.gate_floor:
+                    u.retired = True
+                    out.append(u.ident)
+        return out
 
     def disturb(self, ident: int, sigma: float = 0.01) -> None:
         """The jaws closed beside track `ident`'s cutting and may have pushed or turned it: its position is
@@ -239,13 +265,13 @@ class Tracker:
                                 or np.linalg.norm(u.kf.x[:2] - t.kf.x[:2]) > self.cfg.gate_cap]
                 return
 
-    def predict(self, ident: int, stamp: float) -> TrackState:
-        """Where track `ident` will be at `stamp` (its covariance grown accordingly); KeyError if unknown."""
+    def predict(self, ident: int, stamp: float, belt: BeltTimeline | None = None) -> TrackState:
+        """Where track `ident` will be at `stamp` (its covariance grown accordingly), the belt run as its
+        timeline says (or as `belt`, a timeline with commands of its own); KeyError if unknown."""
         for t in self._tracks:
             if t.ident == ident and not t.retired:
-                dt = stamp - t.stamp
                 kf = KalmanFilter(dim_x=4, dim_z=2)
                 kf.x, kf.P = t.kf.x.copy(), t.kf.P.copy()
-                self._predict(kf, dt)
+                self._predict(kf, t.stamp, stamp, belt)
                 return self._state(t, kf.x, kf.P, stamp)
         raise KeyError(f"no track {ident}")

@@ -97,6 +97,7 @@ class _Context:
     cuttings: list[dict] = field(default_factory=list)
     frames: int = 0
     stats: dict[str, Any] = field(default_factory=dict)
+    belt: list[tuple[float, bool]] = field(default_factory=list)  # the belt's valve as the loop drove it
 
 
 def _is(value: Any, kind: Any) -> bool:
@@ -134,6 +135,7 @@ def _context(rec: Recording) -> _Context:
     cam, T = None, None
     dets: dict[int, list[dict]] = {}
     targets, cuttings, stats, frames = [], [], {}, 0
+    belt: list[tuple[float, bool]] = []
     for m in rec.messages():
         if m.topic == topics.COLOUR:
             frames += 1
@@ -155,6 +157,10 @@ def _context(rec: Recording) -> _Context:
             cuttings.append(_shaped(m, _CUTTING))
         elif m.topic == topics.STATS:
             stats = _shaped(m, {"frames_dropped?": int})
+        elif m.topic == topics.VALVES:
+            running = bool(_shaped(m, {"belt_running": bool})["belt_running"])
+            if not belt or belt[-1][1] != running:
+                belt.append((m.stamp, running))
     if frames == 0:
         seen = ", ".join(sorted({c.topic for c in rec.channels.values()})) or "none"
         raise RecordingError(f"{rec.path}: no camera frames ({topics.COLOUR}) to replay; its topics: {seen}")
@@ -177,7 +183,7 @@ def _context(rec: Recording) -> _Context:
             raise RecordingError(f"{rec.path}: recorded {str(e).replace(tmp + '/', '')}") from None
     if cam is None or T is None:
         raise RecordingError(f"{rec.path}: no camera calibration or camera pose recorded")
-    return _Context(cfg, cam, T, dets, targets, cuttings, frames, stats)
+    return _Context(cfg, cam, T, dets, targets, cuttings, frames, stats, belt)
 
 
 class _Untaken:
@@ -185,15 +191,16 @@ class _Untaken:
 
     def __init__(self, tracker: Tracker, taken: set[int]) -> None:
         self.tracker, self.taken = tracker, taken
+        self.belt = tracker.belt
 
     def tracks(self) -> list:
         return [t for t in self.tracker.tracks() if t.ident not in self.taken]
 
-    def predict(self, ident: int, stamp: float):
-        return self.tracker.predict(ident, stamp)
+    def predict(self, ident: int, stamp: float, belt=None):
+        return self.tracker.predict(ident, stamp, belt)
 
-    def retire(self, ident: int) -> None:
-        self.tracker.retire(ident)
+    def retire(self, ident: int) -> list[int]:
+        return self.tracker.retire(ident)
 
     def disturb(self, ident: int) -> None:
         self.tracker.disturb(ident)
@@ -242,12 +249,21 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
     cycle = make_cycle(cfg, ArmModel.from_config(cfg), None, _Untaken(tracker, taken), None, ctx.T_base_camera)
     pending = [t for t in ctx.targets if "q_from" in t and "leave_s" in t and "tracks_stamp" in t]
     target_rows: list[dict] = []
+    belt_events = list(ctx.belt)
+
+    def belt_until(stamp: float) -> None:
+        """The belt's valve switches up to stamp, into the tracker's timeline, as the cell told it."""
+        while belt_events and belt_events[0][0] <= stamp + 1e-9:
+            tracker.belt.command(*belt_events.pop(0))
 
     def choose_due(stamp: float, inclusive: bool) -> None:
         while pending and (pending[0]["tracks_stamp"] < stamp - 1e-9
                            or (inclusive and pending[0]["tracks_stamp"] <= stamp + 1e-9)):
             t = pending.pop(0)
-            got = cycle.choose(t["leave_s"], np.array(t["q_from"], dtype=float), t["leave_s"])
+            chosen = t.get("chosen_s", t["leave_s"])  # recordings before the belt was run: when it left
+            chosen = chosen if isinstance(chosen, (int, float)) and math.isfinite(chosen) else t["leave_s"]
+            belt_until(chosen)
+            got = cycle.choose(chosen, np.array(t["q_from"], dtype=float), t["leave_s"])
             row = {"stamp": t["stamp"], "cell": t.get("cell"), "recorded_track": t["track"],
                    "recorded_xyz": t["xyz"], "replayed_track": None, "replayed_xyz": None, "error_m": None}
             if got is not None:
@@ -293,6 +309,7 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
                 else:
                     tracker.disturb(ident)
                     taken.discard(ident)
+            belt_until(frame.stamp)
             tracker.update(got.observations, frame.stamp)
             t2 = time.perf_counter()
             det_ms.append(got.detect_s * 1e3)

@@ -116,7 +116,9 @@ class TwinRun:
 
     def report(self) -> dict:
         t_end = self.plant.world_time()
-        rep = report.figures(self.cycle.records, self.plant.results, self.cfg, t_end, self.plant.passed(t_end))
+        rep = report.figures(self.cycle.records, self.plant.results, self.cfg, t_end, self.plant.passed(t_end),
+                             self.cycle.left)
+        rep["belt_stops"] = self.cycle.belt_stops
         rep["composition"] = "threaded" if self.threaded else "lockstep"
         if self.threaded:
             rep["frames_kept"] = self.plant.source.kept()  # of the camera's, by the perception thread

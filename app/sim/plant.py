@@ -76,6 +76,8 @@ class SimConfig:
     time_limit: float = 600.0  # simulated seconds
     drop_probability: float = 0.002  # a cutting slipping from closed jaws on the way to the tray
     nudge_probability: float = 0.0  # a cutting pushed aside by the closing jaws (a miss; it lies on)
+    # m from one cutting's petiole to the next's as they are laid, drawn uniformly: a worker keeps the belt full
+    feed_gap: tuple[float, float] = (0.08, 0.16)
 
 
 def twin_control(cfg: CellConfig, threaded: bool) -> ControlSettings:
@@ -141,7 +143,7 @@ class TwinCamera:
             p.world.advance(world_t)
             placed = p.world.truth()
         frame, self.truths = self.renderer.render(placed, self.rng, stamp=stamp, seq=self._seq,
-                                                  belt_offset=p.world.wc.belt_speed * world_t)
+                                                  belt_offset=p.world.belt_pos)
         self._seq += 1
         return frame
 
@@ -183,8 +185,9 @@ class TwinPlant:
             raise ValueError('the twin has its valves on a CiA 401 node: valves.backend = "canopen"')
         self.model = ArmModel.from_config(cfg)
         self.scale = self.control.bus.scale
-        wc = WorldConfig(belt_speed=cfg.belt.speed, disordered=sc.disordered,
-                         drop_probability=sc.drop_probability, nudge_probability=sc.nudge_probability)
+        wc = WorldConfig(belt_speed=cfg.belt.speed, belt_ramp_s=cfg.belt.ramp_s, disordered=sc.disordered,
+                         drop_probability=sc.drop_probability, nudge_probability=sc.nudge_probability,
+                         feed_gap=sc.feed_gap)
         self.world = World(cfg, wc, np.random.default_rng(sc.seed + 1))
         # The belt already carries cuttings up to just before the pick zone, as on a line that runs.
         self.world.prefill(cfg.belt.pick_x[0] - 0.02)
@@ -249,10 +252,13 @@ class TwinPlant:
         bits = self.control.valves.io
         closed, was_closed = out >> bits.gripper & 1, was >> bits.gripper & 1
         pushed, was_pushed = out >> bits.cylinder & 1, was >> bits.cylinder & 1
+        belt, was_belt = out >> bits.belt & 1, was >> bits.belt & 1
         self._outputs = out
         if out == was and (self._drop_at is None or now < self._drop_at):
             return
         with self.lock:
+            if belt != was_belt:
+                self.world.set_belt(now, bool(belt))
             if closed and not was_closed:
                 tool = self._tool()
                 self.world.advance(now)

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from app.config import CellConfig
+from app.perception.belt import BeltTimeline
 from app.sim import scenes
 from app.sim.cuttings import Placed
 
@@ -31,9 +32,12 @@ log = logging.getLogger("sim")
 
 @dataclass(frozen=True)
 class WorldConfig:
-    belt_speed: float = 0.02
-    feed_interval: float = 3.4  # s between cuttings laid on the belt: head to tail, 17 cm apart at 5 cm/s
-    feed_x: float = -0.30  # where the feeder lays them (base x of the petiole)
+    belt_speed: float = 0.02  # m/s at full speed, while its valve is on
+    belt_ramp_s: float = 0.2  # s from standing to full speed and back (the cell assumes [layout.belt] ramp_s)
+    # m between one cutting laid on the belt and the next (petiole to petiole, drawn uniformly): a worker lays
+    # them by eye, as fast as the belt takes them away; with the belt stopped, no more are laid.
+    feed_gap: tuple[float, float] = (0.08, 0.16)
+    feed_x: float = -0.30  # where the feeder lays them (base x of the petiole), upstream of the camera's view
     belt_y: float = 0.32
     disordered: bool = False
     jaw_margin: float = 0.003  # m, each side of the stem
@@ -71,36 +75,51 @@ class World:
     on_belt: list[Placed] = field(default_factory=list)
     fed: int = 0
     fell_off: int = 0
-    _next_feed: float = 0.0
+    belt: BeltTimeline | None = None  # the belt as it moves (its valve's commands, its ramp); stopped at first
+    belt_pos: float = 0.0  # m the belt has moved
+    _next_lay_pos: float = 0.0
     _feed_left: int = 0
     _empty_since: float | None = None
     _laid_at: float = 0.0
 
+    def __post_init__(self) -> None:
+        if self.belt is None:
+            self.belt = BeltTimeline(self.wc.belt_ramp_s, running=False)
+
     def feed(self, n: int) -> None:
-        """Ask the feeder for n more cuttings, one every feed_interval from now."""
+        """Ask the feeder for n more cuttings, laid one gap behind the last as the belt moves."""
         self._feed_left += n
-        self._next_feed = max(self._next_feed, self.t)
+
+    def set_belt(self, t: float, running: bool) -> None:
+        """The belt's valve switched at t."""
+        self.advance(t)
+        self.belt.command(t, running)
+        self.belt.forget_before(t)
+
+    def _gap(self) -> float:
+        return float(self.rng.uniform(*self.wc.feed_gap))
 
     def prefill(self, until_x: float) -> None:
-        """Lay cuttings as if the feeder had been running: spaced along the belt from the feeder up to until_x,
-        the most downstream first. A stopped belt gets one, in the pick zone, whatever until_x."""
-        spacing = self.wc.belt_speed * self.wc.feed_interval
-        if spacing <= 0:  # a stopped belt: the first cutting is laid in the pick zone
+        """Lay cuttings as if the feeder had been running: gaps apart along the belt from until_x upstream to the
+        feeder, the most downstream first. A stopped belt gets one, in the pick zone, whatever until_x."""
+        if self.wc.belt_speed <= 0:  # a stopped belt: the first cutting is laid in the pick zone
             self._feed_left += 1
             self._lay(self.t, in_zone=True)
             return
-        n = int((until_x - self.wc.feed_x) / spacing)
-        for k in range(n, 0, -1):
+        x = until_x
+        while x >= self.wc.feed_x:
             before = len(self.on_belt)
             self._feed_left += 1
             self._lay(self.t)
             p = self.on_belt[before]
-            self.on_belt[before] = Placed(p.cutting, p.x + k * spacing, p.y, p.heading, p.lift, p.ident)
-        self._next_feed = self.t + self.wc.feed_interval
+            self.on_belt[before] = Placed(p.cutting, p.x + (x - self.wc.feed_x), p.y, p.heading, p.lift, p.ident)
+            x -= self._gap()
+        self._next_lay_pos = self.belt_pos + (self.wc.feed_x - x)  # the next one a gap behind the last
 
     def advance(self, t: float) -> None:
-        """Move the belt to time t, feeding as scheduled; cuttings past the belt's end fall off. A stopped
-        belt gets its cuttings by hand, one at a time in the pick zone, once the last one has been taken."""
+        """Move the belt to time t, as its valve says, feeding by spacing; cuttings past the belt's end fall off.
+        A belt with no speed gets its cuttings by hand, one at a time in the pick zone, once the last one has
+        been taken."""
         if self.wc.belt_speed <= 0:
             if self.on_belt and t - self._laid_at >= self.wc.abandon_s:
                 self.fell_off += len(self.on_belt)
@@ -114,26 +133,25 @@ class World:
                 self._empty_since = None
             self.t = t
             return
-        while self._feed_left and self._next_feed <= t:
-            self._lay(self._next_feed)
-            self._next_feed += self.wc.feed_interval
-        dt = t - self.t
-        if dt > 0:
-            self.on_belt = [Placed(p.cutting, p.x + self.wc.belt_speed * dt, p.y, p.heading, p.lift, p.ident)
-                            for p in self.on_belt]
-        self.t = t
+        dx = self.wc.belt_speed * self.belt.travel(self.t, t) if t > self.t else 0.0
+        if dx > 0:
+            self.on_belt = [Placed(p.cutting, p.x + dx, p.y, p.heading, p.lift, p.ident) for p in self.on_belt]
+            self.belt_pos += dx
+        while self._feed_left and self._next_lay_pos <= self.belt_pos:
+            self._lay(t, behind=self.belt_pos - self._next_lay_pos)
+            self._next_lay_pos += self._gap()
+        self.t = max(self.t, t)
         keep = [p for p in self.on_belt if p.petiole(0.0)[0] < self.wc.end_x]
         self.fell_off += len(self.on_belt) - len(keep)
         self.on_belt = keep
 
-    def _lay(self, when: float, in_zone: bool = False) -> None:
+    def _lay(self, when: float, in_zone: bool = False, behind: float = 0.0) -> None:
+        """A cutting laid at the feeder (in the pick zone by hand), carried `behind` m on since."""
         wc = self.wc
         x = 0.5 * sum(self.cfg.belt.pick_x) if in_zone else wc.feed_x
         (p,) = scenes.scene(self.rng, (x, wc.belt_y), (0.01, 0.02 if not wc.disordered else 0.05),
                             wc.disordered, count=1, first_ident=self.fed)
-        # Laid at `when`: carried on by the belt since then.
-        dx = wc.belt_speed * (self.t - when) if self.t > when else 0.0
-        self.on_belt.append(Placed(p.cutting, p.x + dx, p.y, p.heading, p.lift, p.ident))
+        self.on_belt.append(Placed(p.cutting, p.x + behind, p.y, p.heading, p.lift, p.ident))
         self._laid_at = when
         self.fed += 1
         self._feed_left -= 1
@@ -185,10 +203,12 @@ class World:
         # cylinder drives jaws and cutting its stroke further along the tool's stem axis.
         end = tool[:3, 3] + down * (c.petiole_u + held.along + ins.push_stroke)
         surface = self.cfg.tray.origin[2]
-        depth = float(surface - end[2] + self.rng.normal(0, self.wc.medium_sigma))
+        # Where the cell's pose puts the cut end (a medium that does not give way), then the medium's give.
+        depth_cell = float(surface - end[2])
+        depth = depth_cell + float(self.rng.normal(0, self.wc.medium_sigma))
         incl = float(math.asin(np.clip(-down[2], -1, 1)) + self.rng.normal(0, self.wc.incline_sigma))
         incl = min(incl, math.pi / 2)
-        return {"depth_m": depth, "inclination_rad": incl,
+        return {"depth_m": depth, "depth_cell_m": depth_cell, "inclination_rad": incl,
                 "depth_ok": ins.depth_range[0] <= depth <= ins.depth_range[1],
                 "vertical_ok": ins.inclination_range[0] <= incl <= ins.inclination_range[1],
                 "damaged": held.damaged, "stem_end_xyz": end.tolist()}
