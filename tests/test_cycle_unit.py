@@ -58,7 +58,7 @@ class FakeTracks:
         self.belt = BeltTimeline(0.2, running=False)
         cov = np.diag([1e-8, 1e-8, 1e-8, 1e-8])
         self._tracks = {i: TrackState(i, 0.0, np.array([x, y]), np.array([0.05, 0.0]), 0.0, 0.01, cov, 10, 0,
-                                      True, z, stem) for i, x in enumerate(xs)}
+                                      True, z, stem, 0.0002) for i, x in enumerate(xs)}
         self.retired: list[int] = []
         self.disturbed: list[int] = []
 
@@ -156,3 +156,13 @@ def test_a_pause_takes_effect_between_cuttings(rig):
     cycle.resume()
     _run(cycle, fake, t + 3.0, lambda: cycle.phase == Phase.APPROACH, 5.0)
     assert not math.isnan(cycle.records[0].turn)
+
+
+def test_a_cutting_whose_length_is_uncertain_waits_and_the_cell_takes_the_next(rig):
+    # The depth follows the petiole → cut end length one for one: a cutting whose length the frames have not
+    # settled is no target (the cell says why), and the next one is taken.
+    cycle, fake, tracks, book = rig
+    tracks._tracks[0] = replace(tracks._tracks[0], stem_length_sigma=0.002)
+    cycle.start(0.0)
+    _run(cycle, fake, 0.0, lambda: bool(cycle.records))
+    assert cycle.records[0].track == 1 and cycle.targets.refused[0] == "length uncertain"

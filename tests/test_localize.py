@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from app import calibration, transforms
+from app.perception import refine
 from app.perception.localize import PETIOLE, STEM_END, Localizer, LocalizerConfig, robust_depth
 from app.perception.tracker import Tracker, TrackerConfig
 from app.sim import cuttings, render
@@ -207,3 +208,61 @@ def test_a_cutting_the_jaws_pushed_aside_keeps_its_track_and_is_confirmed_afresh
         assert mine.confirmed == (k >= 14)  # three fresh frames, then a target again
     assert mine.xy[1] == pytest.approx(0.329, abs=0.001)
     assert len(tracker.tracks()) == 2  # the neighbour's, and no third born on the pushed cutting
+
+
+def test_the_cut_end_is_refined_at_full_resolution_where_the_box_centre_is_a_millimetre_off(cam, T, cfg):
+    # The detector places a stem end's box centre to about a pixel at its half resolution (a millimetre on the
+    # belt); the depth follows the cut end one for one. Refined, the end lies within a fifth of a millimetre.
+    rng = np.random.default_rng(11)
+    rend = render.Renderer(cam, T, cfg.belt.height, seed=5)
+    loc = Localizer(cam, T, LocalizerConfig(cfg.belt.height))
+    raw, refined = [], []
+    for k in range(8):
+        pl = cuttings.Placed(cuttings.sample(rng), -0.04 + 0.02 * k, 0.31, rng.uniform(-math.pi, math.pi), ident=k)
+        frame, (tr,) = rend.render([pl], rng)
+        d = np.array(tr.stem_end_px) - tr.petiole_px
+        d /= np.linalg.norm(d)
+        off = tuple(np.array(tr.stem_end_px) + rng.choice([-2.5, 2.5]) * d)  # 1.4 mm along the stem
+        dets = [Det(PETIOLE, 0.9, tr.petiole_px), Det(STEM_END, 0.9, off)]
+        along = np.array([math.cos(tr.yaw), math.sin(tr.yaw)])
+        for rgb, out in ((None, raw), (frame.rgb, refined)):
+            (obs,) = loc.observe(dets, frame.depth, 0.0, rgb)
+            out.append(abs(float((obs.stem_end.xyz[:2] - tr.stem_end_xyz[:2]) @ along)))
+    assert min(raw) > 1.0e-3 and max(refined) < 0.2e-3
+
+
+def test_a_cut_end_under_a_neighbours_leaf_keeps_the_detectors_point():
+    # Beyond the end the profile stays green (a leaf lies there): no clean end of a stem, no refinement.
+    rgb = np.full((200, 200, 3), 50, np.uint8)
+    rgb[95:106, 20:120] = (100, 150, 100)  # a stem along u, its cut end at u = 120
+    assert abs(refine.cut_end(rgb, (40.0, 100.0), (118.0, 100.0))[0] - 119.5) < 0.3
+    rgb[85:116, 121:180] = (88, 128, 108)  # a leaf just beyond it
+    assert refine.cut_end(rgb, (40.0, 100.0), (118.0, 100.0)) is None
+
+
+def test_the_twins_parts_cover_their_own_outline():
+    # Drawn fat, every edge the twin shows would lie outside its truth (cv2's anti-aliased fill: 9 % here).
+    square = np.array([[10.3, 10.3], [40.3, 10.3], [40.3, 40.3], [10.3, 40.3]])
+    cover = render._coverage(square, (60, 60)).astype(float) / 255
+    assert abs(cover.sum() - 30.0**2) < 0.025 * 30.0**2  # an edge within an eighth of a pixel
+    assert cover[25, 10] == pytest.approx(0.2, abs=0.15) and cover[25, 40] == pytest.approx(0.8, abs=0.25)
+
+
+def test_a_neighbours_stem_end_paired_in_some_frames_does_not_change_the_length():
+    from app.perception.localize import CuttingObservation, WorldPoint
+
+    rng = np.random.default_rng(3)
+    tracker = Tracker(TrackerConfig(belt_speed_prior=0.05))
+    lengths = []
+    for k in range(20):
+        pet = np.array([0.05 * k / 10, 0.32, 0.2024])
+        yaw, length = (math.radians(25.0), 0.052) if k % 4 == 1 else (0.0, 0.040)  # a neighbour's end, 1 in 4
+        end = pet + [length * math.cos(yaw), length * math.sin(yaw), 0.0] + rng.normal(0, 0.0002, 3) * [1, 1, 0]
+        cov = np.diag([1e-7, 1e-7, 1e-8])
+        p = WorldPoint(pet, cov, PETIOLE, 0.9, (0.0, 0.0), "fused", 49)
+        e = WorldPoint(end, cov, STEM_END, 0.9, (0.0, 0.0), "fused", 49)
+        tracker.update([CuttingObservation(p, yaw, 0.02, e, k / 10)], k / 10)
+        (s,) = tracker.tracks()
+        lengths.append((s.stem_length, s.stem_length_sigma))
+    assert abs(lengths[-1][0] - 0.040) < 0.0002
+    assert lengths[-1][1] < lengths[3][1] and lengths[-1][1] < 0.0003  # surer with every frame

@@ -120,6 +120,9 @@ class CycleConfig:
     method: CellPlanner = CellPlanner.TOPP
     max_sigma: float = 0.002  # m: a target whose predicted position is less certain is refused
     max_yaw_sigma: float = math.radians(3)  # the jaws tolerate a turn of 20°; the yaw must be far surer
+    # m: the petiole → cut end length sets the depth one for one (25–30 mm allowed around 27.5): a target whose
+    # length is less certain waits for more frames (the belt holds it), and rides off if they never make it so
+    max_length_sigma: float = 0.0005
     yaw_replan: float = math.radians(5)  # a precomputed plan whose target's yaw has since moved this far is redone
     plan_compute_s: float = 0.05  # s a choice and its plan take on the target device, when made at the start
     intercept_iterations: int = 3

@@ -83,6 +83,8 @@ class Targets:
                 self.refused[t.ident] = "no stem end seen"
             elif t.yaw_sigma > self.cc.max_yaw_sigma:
                 self.refused[t.ident] = "yaw uncertain"
+            elif t.stem_length_sigma > self.cc.max_length_sigma:
+                self.refused[t.ident] = "length uncertain"
             else:
                 cands.append(t)
         # Most downstream first: it leaves the zone first.

@@ -19,6 +19,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from app.calibration import CameraInfo
+from app.perception import refine
 
 PETIOLE, STEM_END = 0, 1
 
@@ -83,6 +84,7 @@ class Localizer:
 
     def __init__(self, camera: CameraInfo, T_base_camera: np.ndarray, cfg: LocalizerConfig) -> None:
         self.cam, self.T, self.cfg = camera, np.asarray(T_base_camera, dtype=float), cfg
+        self.refine = refine.RefineConfig()
 
     def ray(self, u: float, v: float) -> np.ndarray:
         """Unit-z ray [x, y, 1] in the camera frame through pixel (u, v), undistorted."""
@@ -90,12 +92,14 @@ class Localizer:
         return np.array([x, y, 1.0])
 
     def point(self, u: float, v: float, depth_mm: np.ndarray | None, cls: int = PETIOLE,
-              conf: float = 1.0) -> WorldPoint:
+              conf: float = 1.0, on_top: bool = False) -> WorldPoint:
+        """The point on the stem's axis seen at (u, v): labelled there (a box's centre), or, on_top, a pixel of the
+        stem's top surface (an edge found in the image), the axis half a stem below it."""
         cfg = self.cfg
         ray = self.ray(u, v)
         R, t = self.T[:3, :3], self.T[:3, 3]
         d_base = R @ ray
-        plane_z = cfg.belt_height + cfg.stem_half
+        plane_z = cfg.belt_height + cfg.stem_half * (2.0 if on_top else 1.0)
         s_plane = (plane_z - t[2]) / d_base[2] if abs(d_base[2]) > 1e-9 else math.nan
         var_plane = (cfg.plane_sigma / abs(d_base[2])) ** 2 if abs(d_base[2]) > 1e-9 else math.inf
         if depth_mm is not None:
@@ -104,7 +108,7 @@ class Localizer:
             z, sd, n = math.nan, math.nan, 0
         if n:
             # Depth is the range along the optical axis; the stem's centre lies half a stem below its top.
-            z = z + cfg.stem_half
+            z = z + (0.0 if on_top else cfg.stem_half)
             sensor = cfg.depth_sigma_at_06 * (z / 0.6) ** 2
             var_depth = sd**2 + (sensor / math.sqrt(n)) ** 2 + (0.5 * cfg.stem_half) ** 2
         if n and math.isfinite(s_plane) and abs(z - s_plane) <= cfg.agree_sigmas * math.sqrt(var_depth + var_plane):
@@ -121,15 +125,19 @@ class Localizer:
         px_sigma = 1.0 / self.cam.K[0, 0] * s
         cov_cam = np.diag([px_sigma**2, px_sigma**2, 0.0])
         cov_cam = cov_cam + var * np.outer(ray, ray)  # p = s·ray: the range's variance along the ray
-        return WorldPoint(R @ p_cam + t, R @ cov_cam @ R.T, cls, conf, (u, v), source, n)
+        xyz = R @ p_cam + t - (np.array([0.0, 0.0, cfg.stem_half]) if on_top else 0.0)
+        return WorldPoint(xyz, R @ cov_cam @ R.T, cls, conf, (u, v), source, n)
 
     def _inside(self, box: tuple[float, float, float, float]) -> bool:
         m = self.cfg.edge_margin
         return box[0] >= m and box[1] >= m and box[2] <= self.cam.width - m and box[3] <= self.cam.height - m
 
-    def observe(self, detections: list, depth_mm: np.ndarray | None, stamp: float) -> list[CuttingObservation]:
+    def observe(self, detections: list, depth_mm: np.ndarray | None, stamp: float,
+                rgb: np.ndarray | None = None) -> list[CuttingObservation]:
         """Detections (with .cls, .conf, .grasp (u, v)) of one frame → one observation per petiole, its yaw
-        from the stem end paired with it (Hungarian on the world distance, gated by the stem's geometry)."""
+        from the stem end paired with it (Hungarian on the world distance, gated by the stem's geometry); with
+        the colour frame, each paired stem end refined to the strip's end at full resolution (app.perception.
+        refine)."""
         # A box the image edge cuts has its centre pulled inwards: not the petiole's position.
         whole = [d for d in detections if self._inside(d.box)]
         pets = [self.point(*d.grasp, depth_mm, PETIOLE, d.conf) for d in whole if d.cls == PETIOLE]
@@ -145,6 +153,9 @@ class Localizer:
         for i, p in enumerate(pets):
             if i in pairs:
                 e = ends[pairs[i]]
+                at = refine.cut_end(rgb, p.pixel, e.pixel, self.refine) if rgb is not None else None
+                if at is not None:
+                    e = self.point(*at, depth_mm, STEM_END, e.conf, on_top=True)
                 dx, dy = e.xyz[:2] - p.xyz[:2]
                 length = math.hypot(dx, dy)
                 sig = math.sqrt(p.cov[0, 0] + p.cov[1, 1] + e.cov[0, 0] + e.cov[1, 1]) / max(length, 1e-3)

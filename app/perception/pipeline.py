@@ -63,7 +63,7 @@ class Pipeline:
         t0 = time.perf_counter()
         dets = self.detector.detect(frame.rgb)
         t1 = time.perf_counter()
-        obs = self.localizer.observe(dets, frame.depth, frame.stamp)
+        obs = self.localizer.observe(dets, frame.depth, frame.stamp, frame.rgb)
         t2 = time.perf_counter()
         self.sink.detections(frame.stamp, frame.seq, dets)
         self.sink.observations(frame.stamp, obs)

@@ -39,6 +39,8 @@ class TrackerConfig:
     yaw_window: int = 15  # frames of yaw kept per track
     yaw_inlier: float = 0.26  # rad (15°) from the samples' median: farther is a wrong pairing
     same_stem_length: float = 0.09  # m up the stem from a petiole where another petiole is of the same cutting
+    stem_window: int = 25  # frames of petiole → cut end length kept per track
+    stem_inlier: float = 0.0015  # m from the samples' median at least: farther is a stem end seen wrongly
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,7 @@ class TrackState:
     confirmed: bool
     z: float
     stem_length: float  # petiole → cut end (m), from the paired stem-end detections; NaN until seen
+    stem_length_sigma: float = math.inf  # its 1-σ (m)
 
     @property
     def position_sigma(self) -> float:
@@ -77,9 +80,30 @@ class _Track:
     misses: int = 0
     confirmed: bool = False
     stem_length: float = math.nan
-    stem_samples: list = field(default_factory=list)
+    stem_length_sigma: float = math.inf
+    stem_samples: list = field(default_factory=list)  # (length m, yaw rad, variance m²) per paired frame
     yaw_samples: list = field(default_factory=list)
     retired: bool = False  # its cutting is in the gripper: no target, and gone at its first miss
+
+
+def _robust_length(samples: list[tuple[float, float, float]], yaw: float, yaw_inlier: float,
+                   floor: float) -> tuple[float, float]:
+    """The petiole → cut end length (m) and its 1-σ from the frames' samples: those whose direction agrees with
+    the track's yaw (a stem end of a neighbour, or a leaf's tip taken for one, points elsewhere), then those
+    near their median; the inverse-variance mean of what is left, no surer than the samples' own spread says."""
+    s = [x for x in samples if not math.isfinite(yaw) or abs(math.remainder(x[1] - yaw, math.tau)) <= yaw_inlier]
+    if not s:
+        return math.nan, math.inf
+    a = np.array([x[0] for x in s])
+    var = np.array([x[2] for x in s])
+    med = float(np.median(a))
+    mad = 1.4826 * float(np.median(np.abs(a - med)))
+    keep = np.abs(a - med) <= max(3.0 * mad, floor)
+    a, var = a[keep], var[keep]
+    w = 1.0 / var
+    mean = float(w @ a / w.sum())
+    spread = float(np.std(a)) / math.sqrt(len(a)) if len(a) > 1 else math.inf
+    return mean, max(math.sqrt(1.0 / float(w.sum())), spread)
 
 
 def _robust_yaw(samples: list[float], frame_sigma: float, inlier: float) -> tuple[float, float]:
@@ -211,19 +235,25 @@ class Tracker:
         t.misses = 0
         t.confirmed = t.confirmed or t.hits >= self.cfg.confirm_hits
         t.z = 0.8 * t.z + 0.2 * float(o.petiole.xyz[2])
-        if o.stem_end is not None:  # the median of what was seen: a stem end of a neighbour paired once
-            t.stem_samples.append(float(np.linalg.norm(o.stem_end.xyz[:2] - o.petiole.xyz[:2])))
-            t.stem_length = float(np.median(t.stem_samples[-25:]))
         if math.isfinite(o.yaw):
             # The yaw of the recent frames, robustly: one stem end paired wrongly (a neighbour's, a leaf taken
             # for one) turns a single frame's yaw by tens of degrees, and the jaws tolerate far less.
             t.yaw_samples.append(o.yaw)
             del t.yaw_samples[: -self.cfg.yaw_window]
             t.yaw, t.yaw_sigma = _robust_yaw(t.yaw_samples, o.yaw_sigma, self.cfg.yaw_inlier)
+        if o.stem_end is not None:
+            r = o.stem_end.xyz[:2] - o.petiole.xyz[:2]
+            length = float(np.linalg.norm(r))
+            d = r / max(length, 1e-9)
+            var = float(d @ (o.petiole.cov[:2, :2] + o.stem_end.cov[:2, :2]) @ d)
+            t.stem_samples.append((length, math.atan2(d[1], d[0]), var))
+            del t.stem_samples[: -self.cfg.stem_window]
+            t.stem_length, t.stem_length_sigma = _robust_length(t.stem_samples, t.yaw, self.cfg.yaw_inlier,
+                                                                self.cfg.stem_inlier)
 
     def _state(self, t: _Track, kf_x: np.ndarray, cov: np.ndarray, stamp: float) -> TrackState:
         return TrackState(t.ident, stamp, kf_x[:2].copy(), kf_x[2:].copy(), t.yaw, t.yaw_sigma, cov.copy(),
-                          t.hits, t.misses, t.confirmed, t.z, t.stem_length)
+                          t.hits, t.misses, t.confirmed, t.z, t.stem_length, t.stem_length_sigma)
 
     def tracks(self) -> list[TrackState]:
         return [self._state(t, t.kf.x, t.kf.P, t.stamp) for t in self._tracks if not t.retired]

@@ -20,6 +20,9 @@ from app.perception.frame import Frame
 from app.sim.cuttings import Placed
 
 SHIFT = 4  # sub-pixel bits for cv2.fillPoly
+# A part's coverage of each pixel is drawn this many times finer and averaged down: cv2.fillPoly's own
+# anti-aliasing lays a part's edge 0.7 px outside its outline (every part drawn fat against its own truth).
+COVERAGE_SCALE = 4
 PETIOLE_BOX = 0.022  # m: side of the labelled square around the petiole
 STEM_END_BOX = 0.016
 
@@ -54,6 +57,16 @@ class Look:
         return cls(gain=float(rng.uniform(0.7, 1.3)), tint=tuple(float(x) for x in rng.uniform(0.9, 1.1, 3)),
                    gradient=float(rng.uniform(-0.25, 0.25)), blur_px=float(rng.choice([0.0, rng.uniform(0.3, 1.4)])),
                    noise=float(rng.uniform(1.5, 6.0)))
+
+
+def _coverage(px: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """0–255: how much of each pixel (centres at integers) the polygon px covers, from a grid COVERAGE_SCALE
+    times finer (a fine pixel counts where its centre lies inside, to an eighth of a pixel)."""
+    k = COVERAGE_SCALE
+    fine = np.zeros((shape[0] * k, shape[1] * k), np.uint8)
+    pts = np.round(((px + 0.5) * k - 0.5) * (1 << SHIFT)).astype(np.int32).reshape(-1, 1, 2)
+    cv2.fillPoly(fine, [pts], 255, lineType=cv2.LINE_8, shift=SHIFT)
+    return cv2.resize(fine, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
 
 
 class Renderer:
@@ -128,8 +141,7 @@ class Renderer:
                 if x1 <= x0 or y1 <= y0:
                     continue
                 pts = np.round((px - [x0, y0]) * (1 << SHIFT)).astype(np.int32).reshape(-1, 1, 2)
-                mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-                cv2.fillPoly(mask, [pts], 255, lineType=cv2.LINE_AA, shift=SHIFT)
+                mask = _coverage(px - [x0, y0], (y1 - y0, x1 - x0))
                 # Soft shadow on the belt, light from above and slightly behind.
                 sh = np.zeros_like(mask)
                 cv2.fillPoly(sh, [pts + np.array([3 << SHIFT, 4 << SHIFT], np.int32)], 255, shift=SHIFT)
