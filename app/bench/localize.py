@@ -6,7 +6,9 @@ within 10 mm), yaw_err_deg_median, id_switches (a cutting's confirmed track iden
 false_tracks (confirmed tracks that never follow a cutting in view), missed_cuttings (cuttings seen in
 ≥ 10 frames whose track was never confirmed), prediction_err_mm_at_1s (every confirmed track predicted one
 second ahead against the truth then, while the petiole is in view), frame_ms (median per frame of localiser
-+ tracker, after the detector).
++ tracker, after the detector); cut_end_err_mm_box and cut_end_err_mm_refined (median, p95: the cut end's
+error along the stem, the detector's box centre and refined, on the same detections), stem_length_err_mm (the
+confirmed tracks' petiole → cut end length when last seen).
 """
 
 from __future__ import annotations
@@ -31,6 +33,14 @@ def _in_image(px: np.ndarray, cam: calibration.CameraInfo) -> bool:
     return bool(0 <= px[0] < cam.width and 0 <= px[1] < cam.height)
 
 
+def _quantiles(values: list[float]) -> dict[str, float] | None:
+    """Median and 95th percentile, in mm, of errors in m."""
+    if not values:
+        return None
+    return {"median": 1000 * float(np.median(values)), "p95": 1000 * float(np.percentile(values, 95)),
+            "n": len(values)}
+
+
 def main(argv: list[str], config_path: str | None = None) -> int:
     p = argparse.ArgumentParser(prog="app bench localize")
     p.add_argument("--frames", type=int, default=500)
@@ -50,6 +60,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     # The feeding of the cell: head to tail along the belt (the world's default spacing), the view full.
     wc = WorldConfig(belt_speed=speed, disordered=args.disordered, feed_x=-0.40)
     world = World(cfg, wc, np.random.default_rng(args.seed))
+    world.set_belt(0.0, True)  # a belt that runs throughout: no cell stops it here
     world.prefill(0.40)
     world.feed(10_000)
     warm = 0.0
@@ -57,8 +68,11 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     rend = render.Renderer(truth.CAMERA, truth.T_BASE_CAMERA, cfg.belt.height, seed=args.seed)
     loc = pipeline.localizer(cfg, cam, T)
     tracker = pipeline.tracker(dataclasses.replace(cfg, belt=dataclasses.replace(cfg.belt, speed=speed)))
+    tracker.belt.command(0.0, True)
     rng = np.random.default_rng(args.seed + 1)
     errs, yaw_errs, chain_ms, pred_err = [], [], [], []
+    end_errs: dict[bool, list[float]] = {False: [], True: []}
+    length_errs: dict[int, float] = {}  # per cutting, its confirmed track's length error when last seen
     seen = defaultdict(int)
     assigned: dict[int, int] = {}
     switches = 0
@@ -76,9 +90,20 @@ def main(argv: list[str], config_path: str | None = None) -> int:
         on_view = {i: xyz for i, xyz in on_view.items() if _in_image(rend.pixel(xyz[None])[0], cam)}
         dets = det.detect(frame.rgb)
         t0 = time.perf_counter()
-        obs = loc.observe(dets, frame.depth, t)
+        obs = loc.observe(dets, frame.depth, t, frame.rgb)
         tracks = tracker.update(obs, t)
         chain_ms.append((time.perf_counter() - t0) * 1e3)
+        # The cut end along the stem against the truth, from the box centre and refined, on the same detections.
+        ends = {tr.ident: (np.array(tr.stem_end_xyz[:2]), np.array([math.cos(tr.yaw), math.sin(tr.yaw)]))
+                for tr in truths}
+        for refined, got in ((False, loc.observe(dets, frame.depth, t)), (True, obs)):
+            for o in got:
+                if o.stem_end is None or not ends:
+                    continue
+                i = min(ends, key=lambda i: np.linalg.norm(o.stem_end.xyz[:2] - ends[i][0]))
+                e = o.stem_end.xyz[:2] - ends[i][0]
+                if np.linalg.norm(e) < 0.010:
+                    end_errs[refined].append(abs(float(e @ ends[i][1])))
         for tr in truths:
             seen[tr.ident] += 1
         for o in obs:
@@ -104,6 +129,10 @@ def main(argv: list[str], config_path: str | None = None) -> int:
                     if i in assigned and assigned[i] != s.ident:
                         switches += 1
                     assigned[i] = s.ident
+                    tr = next((x for x in truths if x.ident == i), None)
+                    if tr is not None and math.isfinite(s.stem_length):
+                        true_len = float(np.linalg.norm(np.subtract(tr.stem_end_xyz[:2], tr.petiole_xyz[:2])))
+                        length_errs[i] = abs(s.stem_length - true_len)
                     pending_pred.append((round(t + 1.0, 6), i, tracker.predict(s.ident, t + 1.0).xy))
         for _, i, xy in [x for x in pending_pred if x[0] == round(t, 6)]:
             if i in on_view:
@@ -122,6 +151,11 @@ def main(argv: list[str], config_path: str | None = None) -> int:
         "frame_ms": statistics.median(chain_ms),
         "frames": args.frames, "cuttings_seen": len(seen), "belt_speed": speed, "disordered": args.disordered,
         "detections_paired": int(len(errs)),
+        # |error| of the cut end along the stem per paired stem end: the detector's box centre, and refined at full
+        # resolution (app.perception.refine), on the same frames; and the tracks' petiole → cut end lengths.
+        "cut_end_err_mm_box": _quantiles(end_errs[False]),
+        "cut_end_err_mm_refined": _quantiles(end_errs[True]),
+        "stem_length_err_mm": _quantiles(list(length_errs.values())),
     }
     print(json.dumps(out))
     return 0

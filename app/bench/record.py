@@ -55,6 +55,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     cam = calibration.load_camera()
     T = calibration.load_handeye().T_base_camera
     world = World(cfg, WorldConfig(belt_speed=cfg.belt.speed, feed_x=-0.40), np.random.default_rng(args.seed))
+    world.set_belt(0.0, True)  # a belt that runs throughout: no cell stops it here
     world.prefill(0.40)
     world.feed(1000)
     rend = render.Renderer(cam, T, cfg.belt.height, seed=args.seed)
@@ -67,6 +68,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
         frames.append(rend.render(world.truth(), rng, stamp=t, seq=k, belt_offset=world.wc.belt_speed * t)[0])
     localizer = pipeline.localizer(cfg, cam, T)
     tracker = pipeline.tracker(cfg)
+    tracker.belt.command(0.0, True)
     times: dict[bool, list[float]] = {False: [], True: []}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.mcap"
