@@ -166,3 +166,18 @@ def test_a_cutting_whose_length_is_uncertain_waits_and_the_cell_takes_the_next(r
     cycle.start(0.0)
     _run(cycle, fake, 0.0, lambda: bool(cycle.records))
     assert cycle.records[0].track == 1 and cycle.targets.refused[0] == "length uncertain"
+
+
+def test_a_cutting_refused_by_the_planner_is_counted_under_its_kind_not_its_message(rig):
+    # The report counts refused cuttings by reason: one name per kind of failure, whatever the numbers in it.
+    from app.planning.errors import OutOfLimits
+
+    cycle, fake, tracks, book = rig
+
+    def out_of_limits(t, *args):
+        raise OutOfLimits(f"the trajectory takes J3 to {180.0 + t.ident:.2f}°, outside [-70°, 180°]")
+
+    cycle.targets.intercept = out_of_limits
+    tracks._tracks[0] = replace(tracks._tracks[0], xy=tracks._tracks[0].xy + [0.03, 0.0])  # in the zone
+    assert cycle.choose(0.0, fake.q, 0.1) is None
+    assert cycle.targets.refused[0] == "out of the joints' limits"

@@ -16,7 +16,7 @@ from app.config import CellConfig
 from app.kinematics.fk import fk
 from app.perception.tracker import TrackState
 from app.planning.collision import Collision
-from app.planning.errors import PlanningError, Refused
+from app.planning.errors import NoPath, OutOfLimits, PlanningError, Refused, Unreachable
 from app.planning.trajectory import JointTrajectory
 
 log = logging.getLogger("cell")
@@ -41,6 +41,19 @@ class Choice:
     # the belt is not run any more.
     belt_stop: float | None = None
     t_chosen: float = math.nan  # when the choice was made (what the belt had been told by then counts)
+
+
+# What the report counts a refused cutting under, per kind of planning failure: one name per kind, not a
+# message per cutting (the log keeps the message).
+_REASONS = ((Collision, "no clear way"), (OutOfLimits, "out of the joints' limits"), (Unreachable, "out of reach"),
+            (NoPath, "no timed path"))
+
+
+def _reason(e: PlanningError) -> str:
+    for kind, name in _REASONS:
+        if isinstance(e, kind):
+            return name
+    return str(e).split(":")[0]  # Refused: "outside the pick zone", "uncertain"
 
 
 class Targets:
@@ -102,7 +115,7 @@ class Targets:
             try:
                 return self.intercept(t, q_from, t_leave, now)
             except PlanningError as e:  # out of the zone, uncertain, out of reach or limits, no clear way
-                self.refused[t.ident] = str(e).split(":")[0]
+                self.refused[t.ident] = _reason(e)
                 log.debug("track %d refused: %s", t.ident, e)
         return None
 
