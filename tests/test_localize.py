@@ -77,16 +77,19 @@ def test_frame_with_no_valid_depth_uses_the_belt_plane(cam, T, cfg):
     assert p.source == "plane" and p.xyz[2] == pytest.approx(cfg.belt.height + 0.0024)
 
 
+def _one(rend, rng, x: float, y: float, heading: float, ident: int):
+    """A frame of one cutting lying at (x, y) on the belt, and its truth."""
+    frame, (tr,) = rend.render([cuttings.Placed(cuttings.sample(rng), x, y, heading, ident=ident)], rng)
+    return frame, tr
+
+
 def test_rendered_cuttings_localise_within_a_millimetre_and_give_their_yaw(cam, T, cfg):
     rng = np.random.default_rng(4)
     rend = render.Renderer(cam, T, cfg.belt.height, seed=2)
     loc = Localizer(cam, T, LocalizerConfig(cfg.belt.height))
     errs, yaw_errs = [], []
     for k in range(4):
-        heading = rng.uniform(-math.pi, math.pi)
-        placed = [cuttings.Placed(cuttings.sample(rng), -0.05 + 0.1 * k, 0.30, heading, ident=k)]
-        frame, truths = rend.render(placed, rng)
-        tr = truths[0]
+        frame, tr = _one(rend, rng, -0.05 + 0.1 * k, 0.30, rng.uniform(-math.pi, math.pi), k)
         dets = [Det(PETIOLE, 0.9, tr.petiole_px), Det(STEM_END, 0.9, tr.stem_end_px)]
         (obs,) = loc.observe(dets, frame.depth, 0.0)
         errs.append(np.abs(obs.petiole.xyz - np.array(tr.petiole_xyz)))
@@ -218,8 +221,7 @@ def test_the_cut_end_is_refined_at_full_resolution_where_the_box_centre_is_a_mil
     loc = Localizer(cam, T, LocalizerConfig(cfg.belt.height))
     raw, refined = [], []
     for k in range(8):
-        pl = cuttings.Placed(cuttings.sample(rng), -0.04 + 0.02 * k, 0.31, rng.uniform(-math.pi, math.pi), ident=k)
-        frame, (tr,) = rend.render([pl], rng)
+        frame, tr = _one(rend, rng, -0.04 + 0.02 * k, 0.31, rng.uniform(-math.pi, math.pi), k)
         d = np.array(tr.stem_end_px) - tr.petiole_px
         d /= np.linalg.norm(d)
         off = tuple(np.array(tr.stem_end_px) + rng.choice([-2.5, 2.5]) * d)  # 1.4 mm along the stem

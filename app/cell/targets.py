@@ -104,8 +104,8 @@ class Targets:
         cands.sort(key=lambda t: -float(t.xy @ np.array([1.0, 0.0])))
         for t in cands:
             # Cheap checks before any planning: in the zone and certain enough a typical approach later.
-            belt, _ = self.hold(t, now)
-            guess = self.tracks.predict(t.ident, t_leave + 1.2, belt)
+            held = self.hold(t, now)
+            guess = self.tracks.predict(t.ident, t_leave + 1.2, held[0])
             if guess.position_sigma > self.cc.max_sigma:
                 self.refused[t.ident] = "position uncertain"
                 continue
@@ -113,18 +113,18 @@ class Targets:
                 log.debug("track %d not yet: x %.3f", t.ident, guess.xy[0])
                 continue
             try:
-                return self.intercept(t, q_from, t_leave, now)
+                return self.intercept(t, q_from, t_leave, now, held)
             except PlanningError as e:  # out of the zone, uncertain, out of reach or limits, no clear way
                 self.refused[t.ident] = _reason(e)
                 log.debug("track %d refused: %s", t.ident, e)
         return None
 
-    def intercept(self, t: TrackState, q_from: np.ndarray, t_leave: float, now: float) -> Choice:
+    def intercept(self, t: TrackState, q_from: np.ndarray, t_leave: float, now: float, held=None) -> Choice:
         """The approach that meets track t where it will be when the gripper arrives (Refused where that
         lies outside the pick zone or is not certain enough)."""
         bx, by = self.cfg.belt.pick_x, self.cfg.belt.pick_y
         c = self.cc
-        belt, t_stop = self.hold(t, now)
+        belt, t_stop = held or self.hold(t, now)  # held: hold(t, now), already worked out
         arrive = t_leave + 1.5
         total_plan = 0.0
         for _ in range(c.intercept_iterations):

@@ -5,7 +5,7 @@ of its measured velocity alone: a stopped belt is a known zero, and a start or a
 belt's state is its gain g ∈ [0, 1], the share of its full speed; a command moves g linearly to 1 or 0 in
 `ramp_s`. `travel(t0, t1)` = ∫ g dt: seconds at full speed, which times a track's full-speed velocity gives
 its displacement. Commands may lie ahead (a stop scheduled for when a target reaches the end of the pick
-zone); a prediction counts them, and `cancel_after` takes back what has not yet happened.
+zone); a prediction counts them, and a later command takes back what was scheduled after it.
 """
 
 from __future__ import annotations
@@ -34,11 +34,6 @@ class BeltTimeline:
         del self._times[i:], self._runs[i:]
         self._times.append(t)
         self._runs.append(running)
-
-    def cancel_after(self, t: float) -> None:
-        """Commands scheduled after t are taken back."""
-        i = bisect.bisect_right(self._times, t)
-        del self._times[i:], self._runs[i:]
 
     def commanded(self, t: float) -> bool:
         """What the belt is commanded to do at t (the last command at or before it)."""

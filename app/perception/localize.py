@@ -34,6 +34,7 @@ class LocalizerConfig:
     agree_sigmas: float = 4.0
     pair_distance: tuple[float, float] = (0.02, 0.07)  # petiole ↔ stem end, m
     edge_margin: float = 2.0  # px: boxes reaching nearer the image edge are cut by it
+    refine: refine.RefineConfig = refine.RefineConfig()  # the cut end at full resolution
 
 
 @dataclass(frozen=True)
@@ -84,7 +85,6 @@ class Localizer:
 
     def __init__(self, camera: CameraInfo, T_base_camera: np.ndarray, cfg: LocalizerConfig) -> None:
         self.cam, self.T, self.cfg = camera, np.asarray(T_base_camera, dtype=float), cfg
-        self.refine = refine.RefineConfig()
 
     def ray(self, u: float, v: float) -> np.ndarray:
         """Unit-z ray [x, y, 1] in the camera frame through pixel (u, v), undistorted."""
@@ -153,7 +153,7 @@ class Localizer:
         for i, p in enumerate(pets):
             if i in pairs:
                 e = ends[pairs[i]]
-                at = refine.cut_end(rgb, p.pixel, e.pixel, self.refine) if rgb is not None else None
+                at = refine.cut_end(rgb, p.pixel, e.pixel, self.cfg.refine) if rgb is not None else None
                 if at is not None:
                     e = self.point(*at, depth_mm, STEM_END, e.conf, on_top=True)
                 dx, dy = e.xyz[:2] - p.xyz[:2]
