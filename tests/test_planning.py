@@ -190,3 +190,55 @@ def test_the_transfer_turns_the_cutting_about_the_vertical_where_that_is_faster(
             assert traj.duration <= unturned.duration + 1e-3
             turned, plain = turned + traj.duration, plain + unturned.duration
     assert turned < 0.9 * plain
+
+
+def _off_axis(arm, traj, end: int, axis: np.ndarray, within: float) -> float:
+    """m: the TCP's largest distance from the line through the leg's end (0 start, -1 goal) along `axis`, while
+    it lies within `within` of that end along the axis."""
+    _, q, _, _ = traj.grid(1000.0)
+    p = np.array([fk(arm, qi)[:3, 3] for qi in (q if end == 0 else q[::-1])])
+    d = p - p[0]
+    along = d @ axis
+    inside = np.argmax(along > within) if np.any(along > within) else len(p)
+    return float(np.linalg.norm(d[:inside] - np.outer(along[:inside], axis), axis=1).max())
+
+
+def _legs(cfg, arm) -> tuple[float, list[float], list[float]]:
+    """Transfers from four pick-zone points into four tray cells and the approaches back: the TCP's largest
+    distance from the via points' axes near the ends, and per leg the highest rise above its ends and the
+    duration."""
+    from app.cell.targets import Targets
+
+    cyc = Cycle(cfg, arm, None, None, None)
+    cc, targets = cyc.cc, Targets(cfg, cyc.cc, cyc.motion, None)
+    up = np.array([0.0, 0.0, 1.0])
+    worst, peaks, durations = 0.0, [], []
+    for i, pick in enumerate(layout.pick_zone_points(cfg, 2, 2)):
+        grasp = layout.grasp_pose(0.6 * i, pick)
+        q = ik.ik(arm, grasp)
+        for cell in (0, 9, 22, 31):
+            traj, _, alpha, turn = cyc.transfer(q, cell, cfg.insertion.grip_to_stem_end)
+            ins = fk(arm, traj.sample(traj.duration)[0])
+            back, _ = targets.approach(traj.sample(traj.duration)[0], grasp)
+            worst = max(worst, _off_axis(arm, traj, 0, up, 0.7 * cc.lift),
+                        _off_axis(arm, traj, -1, ins[:3, 1], 0.7 * cc.approach),
+                        _off_axis(arm, back, 0, ins[:3, 1], 0.7 * cc.retract),
+                        _off_axis(arm, back, -1, up, 0.7 * cc.lift))
+            for leg in (traj, back):
+                _, qs, _, _ = leg.grid(250.0)
+                z = [fk(arm, qi)[2, 3] for qi in qs]
+                peaks.append(max(z) - max(z[0], z[-1]))
+                durations.append(leg.duration)
+    return worst, peaks, durations
+
+
+def test_the_jaws_leave_and_arrive_along_their_axis(cfg, arm, monkeypatch):
+    """The paths' corners are rounded off, not their ends: the jaws come down onto the cutting and into the tray
+    cell, and leave the stem they released, along the via point's axis; between the via points the path rises
+    far less than a chordal spline's, and the legs are shorter for it."""
+    worst, peaks, durations = _legs(cfg, arm)
+    assert worst <= 0.002
+    monkeypatch.setattr(topp, "KNOT_EXPONENT", 1.0)
+    _, chordal_peaks, chordal_durations = _legs(cfg, arm)
+    assert np.mean(peaks) < 0.8 * np.mean(chordal_peaks)
+    assert np.mean(durations) < 0.95 * np.mean(chordal_durations)

@@ -111,9 +111,13 @@ class Tracks(Protocol):
 
 @dataclass(frozen=True)
 class CycleConfig:
-    lift: float = 0.035  # m above the belt after the grasp, and above the target before it
-    approach: float = 0.035  # m above the insertion pose (along the stem): the cut end clears the medium
-    retract: float = 0.035
+    # The via points, m: above the belt after the grasp and above the target before it (lift), above the insertion
+    # pose along the stem (approach: the cut end clears the medium) and back along it after the release (retract).
+    # The spline through them rises about twice as high between them (app.planning.topp); within 70 % of these
+    # heights of either end it keeps within 2 mm of the straight line along the via point's axis.
+    lift: float = 0.025
+    approach: float = 0.025
+    retract: float = 0.025
     close_s: float = 0.10  # pneumatic actuation times
     open_s: float = 0.08
     push_s: float = 0.15

@@ -36,11 +36,15 @@ from app.planning.trajectory import JointTrajectory
 
 STEP = 0.01  # grid spacing of the path parameter (rad of joint-space chord)
 MARGIN = 0.995  # the profile's share of the acceleration limit, for the error between grid points
+# Between chordal (1) and centripetal (0.5) knots: centripetal ones hug the via points closest but bend sharply
+# there (slower, and off the retract's axis by up to 10 mm within 20 mm of the ends); at 0.75 the path stays within
+# 3 mm of the axis there and the legs of a tray are 8 % shorter than chordal.
+KNOT_EXPONENT = 0.75
 
 
 @dataclass(frozen=True)
 class Path:
-    """A joint path q(s): a cubic spline through the waypoints, s the joint-space chord length (rad)."""
+    """A joint path q(s): a cubic spline through the waypoints, s about the joint-space chord length (rad)."""
 
     spline: CubicSpline
 
@@ -52,8 +56,12 @@ class Path:
             names = ["start"] + [f"via {k}" for k in range(1, len(waypoints) - 1)] + ["goal"]
             i = int(same[0])
             raise NoPath(f"{names[i + 1]} is the same as {names[i]}: the path has no direction there")
-        chord = np.concatenate([[0.0], np.cumsum(steps)])
-        return cls(CubicSpline(chord, waypoints, bc_type="natural", axis=0))
+        # Knots spaced by chord^KNOT_EXPONENT, not by chord: between a short rise and a long traverse the
+        # chordal spline overshoots, far above its via points (113 mm on average over 35 mm ones), and the
+        # detour costs time; scaled back to the chord's total so s keeps its units for the grid.
+        knots = np.concatenate([[0.0], np.cumsum(steps**KNOT_EXPONENT)])
+        knots *= float(steps.sum()) / float(knots[-1])
+        return cls(CubicSpline(knots, waypoints, bc_type="natural", axis=0))
 
     @property
     def length(self) -> float:
