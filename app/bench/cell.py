@@ -23,7 +23,11 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     p.add_argument("--threaded", action="store_true", help="the service's threads in real time, not lockstep")
     p.add_argument("--feed-gap", default=None, metavar="LO,HI",
                    help="m from one cutting's petiole to the next's as the twin's feeder lays them (default 0.08,0.16)")
+    p.add_argument("--unfit", type=float, default=cell.SimConfig.unfit, metavar="SHARE",
+                   help="share of the feed that is unfit: too short, too long, broken, crossed pairs (default 0.1)")
     args = p.parse_args(argv)
+    if not 0 <= args.unfit <= 1:
+        p.error("--unfit: a share, 0 to 1")
     gap = cell.SimConfig.feed_gap
     if args.feed_gap:
         try:
@@ -39,7 +43,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     det = open_detector(args.weights)
     with tempfile.TemporaryDirectory() as tmp:
         rep = cell.run(cfg, det, cell.SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered,
-                                              feed_gap=gap),
+                                              feed_gap=gap, unfit=args.unfit),
                        Path(tmp), progress=False, threaded=args.threaded)
     print(json.dumps(rep))
     return 0

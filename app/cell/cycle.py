@@ -28,6 +28,7 @@ from typing import Protocol
 
 import numpy as np
 
+from app.cell.grading import Grader, GradingConfig
 from app.cell.motion import Motion
 from app.cell.targets import Choice, Targets
 from app.cell.transfer import Ranked, Transfers
@@ -190,18 +191,23 @@ class CuttingRecord:
 class Cycle:
     def __init__(self, cfg: CellConfig, model: ArmModel, arm: Arm, tracks: Tracks, book: TrayBook,
                  cc: CycleConfig | None = None, sink: Sink | None = None,
-                 geometry: CellGeometry | None = None) -> None:
+                 geometry: CellGeometry | None = None, grading: GradingConfig | None = None) -> None:
         self.cfg, self.model, self.arm, self.tracker, self.book = cfg, model, arm, tracks, book
         self.cc = cc or CycleConfig()
         self.geometry = geometry or CellGeometry(cfg, model)
         self.motion = Motion(model, self.geometry, self.cc.method)
-        self.targets = Targets(cfg, self.cc, self.motion, tracks)
+        self.grader = Grader(grading or GradingConfig.from_config(cfg))
+        self.targets = Targets(cfg, self.cc, self.motion, tracks, self.grader)
         # The belt's commands, shared with the tracks; a cycle that only plans transfers has no tracks.
         self.belt: BeltTimeline = tracks.belt if tracks is not None else BeltTimeline(0.0, running=True)
         self._belt_on = False  # what the belt's valve was last told
         self._stood_since: float | None = None  # the belt stands for a cutting that is no target yet
-        # Tracks that left the pick zone untaken, and why the cell refused each (the report's `refused`).
+        # Tracks that left the pick zone untaken, and why the cell refused each (the report's `refused`), or why
+        # grading rejected it (`rejected`); where each was last seen (x, y).
         self.left: dict[int, str] = {}
+        self.rejected: dict[int, str] = {}
+        self.left_xy: dict[int, tuple[float, float]] = {}
+        self._announced: set[int] = set()  # verdicts recorded
         self._last_seen: dict[int, float] = {}
         self._gone: set[int] = set()  # tracks whose cutting the gripper took
         self._real: set[int] = set()  # tracks once confirmed: cuttings (an unconfirmed one may be a leaf's glint)
@@ -376,7 +382,8 @@ class Cycle:
             self._stood_since = None
             return
         bx = self.cfg.belt.pick_x
-        waiting = any(bx[0] <= t.xy[0] <= bx[1] for t in self.tracker.tracks() if t.ident not in self._taken)
+        waiting = any(bx[0] <= t.xy[0] <= bx[1] for t in self.tracker.tracks()
+                      if t.ident not in self._taken and t.ident not in self.grader.verdict)
         self._stood_since = now if self._stood_since is None else self._stood_since
         if not waiting or now - self._stood_since >= self.cc.hold_s:
             log.info("belt runs: %s", "a cutting in the zone stayed no target" if waiting else "no target in the zone")
@@ -388,15 +395,38 @@ class Cycle:
         end = self.cfg.belt.pick_x[1]
         tracks = self.tracker.tracks()
         self._real.update(t.ident for t in tracks if t.confirmed)
-        seen = {t.ident: float(t.xy[0]) for t in tracks}
-        for ident, x in list(self._last_seen.items()):
-            if ident in self._taken or ident in self._gone or ident in self.left or ident not in self._real:
+        self._announce(tracks)
+        seen = {t.ident: (float(t.xy[0]), float(t.xy[1])) for t in tracks}
+        for ident, (x, y) in list(self._last_seen.items()):
+            if (ident in self._taken or ident in self._gone or ident in self.left or ident in self.rejected
+                    or ident not in self._real):
                 continue
-            if (ident in seen and seen[ident] > end + 0.01) or (ident not in seen and x > end - 0.03):
-                why = self.targets.refused.get(ident, "not reached in time")
+            if (ident in seen and seen[ident][0] > end + 0.01) or (ident not in seen and x > end - 0.03):
+                self.left_xy[ident] = seen.get(ident, (x, y))
+                # A faint track is as often a leaf taken for a petiole as a cutting: it is no target, but it is not
+                # counted as a cutting graded out.
+                if self.grader.verdict.get(ident, "faint") != "faint":
+                    self.rejected[ident] = self.grader.verdict[ident]
+                    log.info("cutting (track %d) rejected into the bin: %s", ident, self.rejected[ident])
+                    continue
+                why = self.grader.verdict.get(ident) or self.targets.refused.get(ident, "not reached in time")
                 self.left[ident] = why
                 log.info("cutting (track %d) left the pick zone unstuck: %s", ident, why)
         self._last_seen = seen
+
+    def _announce(self, tracks: list[TrackState]) -> None:
+        """Each new verdict into the recording (/cell/cutting, outcome rejected), with what it was judged on, so
+        that a replay can judge the same frames by another rule."""
+        for t in tracks:
+            why = self.grader.verdict.get(t.ident)
+            if why is None or t.ident in self._announced:
+                continue
+            self._announced.add(t.ident)
+            self.sink.cutting(self._now, {"track": t.ident, "outcome": "rejected", "reason": why,
+                                          "xy": t.xy.tolist(), "yaw": float(t.yaw), "stem_length": t.stem_length,
+                                          "stem_length_sigma": t.stem_length_sigma, "confidence": t.confidence,
+                                          "end_hits": t.end_hits, "straightness": t.straightness,
+                                          "hits": t.hits})
 
     def _start_cutting(self, now: float) -> None:
         q_from = self.arm.joints()

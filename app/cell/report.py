@@ -62,11 +62,18 @@ def table(report: dict, title: str = "simulated cell") -> str:
         lines.append(f"{'left the belt unstuck':34} {'':>9} {report['passed_unpicked']:>9}")
     for why, n in sorted(report.get("refused", {}).items()):
         lines.append(f"{'  refused: ' + why:34} {'':>9} {n:>9}")
+    if report.get("rejected"):
+        lines.append(f"{'graded out (the reject bin)':34} {'':>9} {report['rejected']:>9}")
+        for why, n in sorted(report.get("rejected_by_reason", {}).items()):
+            lines.append(f"{'  ' + why:34} {'':>9} {n:>9}")
+    g = report.get("grading")
+    if g and g.get("precision") is not None:
+        lines.append(f"{'grading precision / recall':34} {'':>9} {g['precision']:>4.2f}/{g['recall'] or 0:<4.2f}")
     return "\n".join(lines)
 
 
 def figures(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, t_end: float,
-            passed: int = 0, refused: dict[int, str] | None = None) -> dict:
+            passed: int = 0, refused: dict[int, str] | None = None, rejected: dict[int, str] | None = None) -> dict:
     """The cell's figures from its cutting records and, per insertion, what the medium got (the twin's truth:
     depth, inclination, damage, where the cut end went); t_end is the run's length in the plant's time."""
     # Per cutting, its last attempt: one missed and then gone for again and stuck is stuck.
@@ -119,6 +126,9 @@ def figures(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, 
         "passed_unpicked": passed,
         # The cuttings the cell let go past the pick zone, by why it refused each (as the cell saw them).
         "refused": dict(Counter((refused or {}).values())),
+        # The cuttings grading rejected (app.cell.grading): they rode off into the reject bin.
+        "rejected": len(rejected or {}),
+        "rejected_by_reason": dict(Counter((rejected or {}).values())),
         "sim_time_s": t_end,
         "depths_mm": [1000 * r["depth_m"] for r in results],
         # The cell's own depth error: where its pose put the cut end against the target depth, the medium's

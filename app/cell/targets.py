@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app import layout
+from app.cell.grading import Grader, GradingConfig
 from app.cell.motion import Motion
 from app.config import CellConfig
 from app.kinematics.fk import fk
@@ -59,10 +60,11 @@ def _reason(e: PlanningError) -> str:
 class Targets:
     """cc: the CycleConfig (max_sigma, max_yaw_sigma, yaw_replan, intercept_iterations, lift, retract)."""
 
-    def __init__(self, cfg: CellConfig, cc, motion: Motion, tracks) -> None:
+    def __init__(self, cfg: CellConfig, cc, motion: Motion, tracks, grader: Grader | None = None) -> None:
         self.cfg, self.cc, self.motion, self.tracks = cfg, cc, motion, tracks
         self.model = motion.model
         self.refused: dict[int, str] = {}  # per track, why it was last not chosen
+        self.grader = grader or Grader(GradingConfig(enabled=False))
 
     def hold(self, t: TrackState, now: float):
         """The belt as it will run if track t is the target: its timeline, with a stop at the latest time that
@@ -83,13 +85,16 @@ class Targets:
 
     def choose(self, now: float, q_from: np.ndarray, t_leave: float, taken: set[int]) -> Choice | None:
         """The next target and its approach trajectory, leaving q_from at t_leave: the first confirmed,
-        certain, reachable track whose intercept lies in the pick zone. A function of the tracks, q_from
-        and t_leave only, so a replay asks it again with the recorded ones."""
+        certain, reachable track within spec (the grader's) whose intercept lies in the pick zone. A function of
+        the tracks, q_from and t_leave only, so a replay asks it again with the recorded ones."""
         bx = self.cfg.belt.pick_x
         cands = []
-        for t in self.tracks.tracks():
+        tracks = self.tracks.tracks()
+        for t in tracks:
             if t.ident in taken:
                 continue
+            if self.grader.judge(t, tracks) is not None:
+                continue  # out of spec: it rides off into the reject bin
             if not t.confirmed:
                 self.refused[t.ident] = "not confirmed"
             elif not math.isfinite(t.yaw):

@@ -32,7 +32,7 @@ class LocalizerConfig:
     plane_sigma: float = 0.0007  # m, along the ray: belt plane calibration and stem size spread
     depth_sigma_at_06: float = 0.001  # m at 0.6 m, growing with the square of the range
     agree_sigmas: float = 4.0
-    pair_distance: tuple[float, float] = (0.02, 0.07)  # petiole ↔ stem end, m
+    pair_distance: tuple[float, float] = (0.018, 0.072)  # petiole ↔ stem end, m (grading judges the length)
     edge_margin: float = 2.0  # px: boxes reaching nearer the image edge are cut by it
     refine: refine.RefineConfig = refine.RefineConfig()  # the cut end at full resolution
 
@@ -61,6 +61,9 @@ class CuttingObservation:
     yaw_sigma: float
     stem_end: WorldPoint | None
     stamp: float
+    # Share of the straight line petiole → cut end that is stem in the colour frame (refine.straightness); NaN
+    # where unpaired or without colour
+    straightness: float = math.nan
 
 
 def robust_depth(depth_mm: np.ndarray, u: float, v: float, window: int) -> tuple[float, float, int]:
@@ -156,10 +159,11 @@ class Localizer:
                 at = refine.cut_end(rgb, p.pixel, e.pixel, self.cfg.refine) if rgb is not None else None
                 if at is not None:
                     e = self.point(*at, depth_mm, STEM_END, e.conf, on_top=True)
+                straight = refine.straightness(rgb, p.pixel, e.pixel, self.cfg.refine) if rgb is not None else math.nan
                 dx, dy = e.xyz[:2] - p.xyz[:2]
                 length = math.hypot(dx, dy)
                 sig = math.sqrt(p.cov[0, 0] + p.cov[1, 1] + e.cov[0, 0] + e.cov[1, 1]) / max(length, 1e-3)
-                out.append(CuttingObservation(p, math.atan2(dy, dx), sig, e, stamp))
+                out.append(CuttingObservation(p, math.atan2(dy, dx), sig, e, stamp, straight))
             else:
                 out.append(CuttingObservation(p, math.nan, math.inf, None, stamp))
         return out

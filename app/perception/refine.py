@@ -95,3 +95,31 @@ def cut_end(rgb: np.ndarray, petiole_px: tuple[float, float], end_px: tuple[floa
         return None
     u, v = e + tk * d
     return float(u), float(v)
+
+
+def straightness(rgb: np.ndarray, petiole_px: tuple[float, float], end_px: tuple[float, float],
+                 cfg: RefineConfig | None = None, span: tuple[float, float] = (0.15, 0.85)) -> float:
+    """The share of the straight line from the petiole to the cut end (its `span`, clear of the petiole's leaves
+    and the end's roots) along which the colour is stem or leaf: at least 0.3 of the greenness of the line's
+    greenest fifth (a leaf over the stem is about 0.6 of it, the belt near 0). A stem kinked or broken between
+    them leaves the line over the belt; NaN where the line leaves the frame."""
+    cfg = cfg or RefineConfig()
+    p, e = np.asarray(petiole_px, dtype=np.float64), np.asarray(end_px, dtype=np.float64)
+    n = float(np.linalg.norm(e - p))
+    if n < 4.0:
+        return math.nan
+    d = (e - p) / n
+    perp = np.array([-d[1], d[0]])
+    t = np.arange(span[0] * n, span[1] * n + 1e-9, 1.0)
+    s = np.arange(-1.0, 1.0 + 1e-9, 1.0)
+    pts = p[None, None, :] + t[:, None, None] * d + s[None, :, None] * perp
+    h, w = rgb.shape[:2]
+    x0, y0 = int(math.floor(pts[..., 0].min())), int(math.floor(pts[..., 1].min()))
+    x1, y1 = int(math.ceil(pts[..., 0].max())) + 1, int(math.ceil(pts[..., 1].max())) + 1
+    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+        return math.nan
+    green = greenness(rgb[y0:y1, x0:x1])
+    mx, my = (pts[..., 0] - x0).astype(np.float32), (pts[..., 1] - y0).astype(np.float32)
+    prof = cv2.remap(green, mx, my, cv2.INTER_LINEAR).mean(axis=1)
+    level = max(float(np.percentile(prof, 80)), cfg.min_contrast)
+    return float(np.mean(prof >= 0.3 * level))

@@ -61,6 +61,11 @@ class TrackState:
     z: float
     stem_length: float  # petiole → cut end (m), from the paired stem-end detections; NaN until seen
     stem_length_sigma: float = math.inf  # its 1-σ (m)
+    # What grading judges (app.cell.grading): the petiole's mean detection confidence, the frames with a cut end
+    # paired, and the median share of the straight line petiole → cut end that was stem in them.
+    confidence: float = math.nan
+    end_hits: int = 0
+    straightness: float = math.nan
 
     @property
     def position_sigma(self) -> float:
@@ -83,6 +88,9 @@ class _Track:
     stem_length_sigma: float = math.inf
     stem_samples: list = field(default_factory=list)  # (length m, yaw rad, variance m²) per paired frame
     yaw_samples: list = field(default_factory=list)
+    conf_sum: float = 0.0
+    end_hits: int = 0
+    straight_samples: list = field(default_factory=list)
     retired: bool = False  # its cutting is in the gripper: no target, and gone at its first miss
 
 
@@ -225,7 +233,10 @@ class Tracker:
             if j not in matched_o:
                 self._tracks.append(_Track(self._next, self._new_filter(o), stamp, o.yaw, o.yaw_sigma,
                                            float(o.petiole.xyz[2]),
-                                           yaw_samples=[o.yaw] if math.isfinite(o.yaw) else []))
+                                           yaw_samples=[o.yaw] if math.isfinite(o.yaw) else [],
+                                           conf_sum=o.petiole.conf, end_hits=int(o.stem_end is not None),
+                                           straight_samples=[o.straightness] if math.isfinite(o.straightness)
+                                           else []))
                 self._next += 1
         return self.tracks()
 
@@ -235,6 +246,10 @@ class Tracker:
         t.misses = 0
         t.confirmed = t.confirmed or t.hits >= self.cfg.confirm_hits
         t.z = 0.8 * t.z + 0.2 * float(o.petiole.xyz[2])
+        t.conf_sum += o.petiole.conf
+        if math.isfinite(o.straightness):
+            t.straight_samples.append(o.straightness)
+            del t.straight_samples[: -self.cfg.stem_window]
         if math.isfinite(o.yaw):
             # The yaw of the recent frames, robustly: one stem end paired wrongly (a neighbour's, a leaf taken
             # for one) turns a single frame's yaw by tens of degrees, and the jaws tolerate far less.
@@ -242,6 +257,7 @@ class Tracker:
             del t.yaw_samples[: -self.cfg.yaw_window]
             t.yaw, t.yaw_sigma = _robust_yaw(t.yaw_samples, o.yaw_sigma, self.cfg.yaw_inlier)
         if o.stem_end is not None:
+            t.end_hits += 1
             r = o.stem_end.xyz[:2] - o.petiole.xyz[:2]
             length = float(np.linalg.norm(r))
             d = r / max(length, 1e-9)
@@ -253,7 +269,9 @@ class Tracker:
 
     def _state(self, t: _Track, kf_x: np.ndarray, cov: np.ndarray, stamp: float) -> TrackState:
         return TrackState(t.ident, stamp, kf_x[:2].copy(), kf_x[2:].copy(), t.yaw, t.yaw_sigma, cov.copy(),
-                          t.hits, t.misses, t.confirmed, t.z, t.stem_length, t.stem_length_sigma)
+                          t.hits, t.misses, t.confirmed, t.z, t.stem_length, t.stem_length_sigma,
+                          t.conf_sum / t.hits if t.hits else math.nan, t.end_hits,
+                          float(np.median(t.straight_samples)) if t.straight_samples else math.nan)
 
     def tracks(self) -> list[TrackState]:
         return [self._state(t, t.kf.x, t.kf.P, t.stamp) for t in self._tracks if not t.retired]
@@ -290,7 +308,7 @@ class Tracker:
                 p = t.kf.P[:2, :2]
                 t.kf.P[:2, :2] = p + max(0.0, sigma**2 - float(np.linalg.eigvalsh(p).min())) * np.eye(2)
                 t.yaw, t.yaw_sigma, t.yaw_samples = math.nan, math.pi, []
-                t.hits, t.confirmed = 0, False
+                t.hits, t.confirmed, t.conf_sum = 0, False, 0.0
                 self._tracks = [u for u in self._tracks if u is t or u.confirmed
                                 or np.linalg.norm(u.kf.x[:2] - t.kf.x[:2]) > self.cfg.gate_cap]
                 return

@@ -9,10 +9,13 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+
+import numpy as np
 
 from app import calibration
 from app.cell import report
@@ -82,6 +85,9 @@ class TwinRun:
             self.cell, self.plant, sc.frame_rate, sc.perception_latency)
         self.cycle, self.book, self.tracker = self.cell.cycle, self.cell.book, self.cell.tracker
         self._t0 = 0.0
+        # Lockstep: per true cutting that rode off untaken, what the cell said of it: (rejected or refused, why).
+        self.fates: dict[int, tuple[str, str]] = {}
+        self._mapped: set[int] = set()
 
     @property
     def t(self) -> float:
@@ -97,6 +103,26 @@ class TwinRun:
 
     def step(self) -> None:
         self.scheduler.step()
+        self._map_due()
+
+    def _map_due(self) -> None:
+        if self.world is not None and len(self.cycle.left_xy) > len(self._mapped):
+            self._map_left()
+
+    def _map_left(self) -> None:
+        """Tracks that just left the pick zone untaken, to the true cutting at their place (the world still has
+        it: the belt's end is further on)."""
+        c = self.cycle
+        for ident, xy in c.left_xy.items():
+            if ident in self._mapped:
+                continue
+            self._mapped.add(ident)
+            bh = self.cfg.belt.height
+            near = [(float(np.hypot(*(p.petiole(bh)[:2] - np.array(xy)))), p.ident) for p in self.world.on_belt]
+            d, true = min(near, default=(math.inf, -1))
+            if d <= 0.015 and true not in self.fates:
+                fate = ("rejected", c.rejected[ident]) if ident in c.rejected else ("refused", c.left[ident])
+                self.fates[true] = fate
 
     def handled(self) -> int:
         """Cuttings gone for (a miss gone for again counts once)."""
@@ -107,7 +133,11 @@ class TwinRun:
         return self.handled() >= self.sc.cuttings or self.plant.world_time() >= self.sc.time_limit
 
     def until(self, cond, limit_s: float) -> bool:
-        return self.scheduler.run_until(cond, limit_s)
+        def due() -> bool:
+            self._map_due()
+            return cond()
+
+        return self.scheduler.run_until(due, limit_s)
 
     def progress_line(self) -> str:
         c = self.cycle
@@ -117,8 +147,11 @@ class TwinRun:
     def report(self) -> dict:
         t_end = self.plant.world_time()
         rep = report.figures(self.cycle.records, self.plant.results, self.cfg, t_end, self.plant.passed(t_end),
-                             self.cycle.left)
+                             self.cycle.left, self.cycle.rejected)
         rep["belt_stops"] = self.cycle.belt_stops
+        if self.world is not None:
+            planted = {r["ident"] for r in self.plant.results}
+            rep["grading"] = grading_figures(self.world.unfit, planted, self.fates)
         rep["composition"] = "threaded" if self.threaded else "lockstep"
         if self.threaded:
             rep["frames_kept"] = self.plant.source.kept()  # of the camera's, by the perception thread
@@ -126,6 +159,35 @@ class TwinRun:
 
     def close(self) -> None:
         self.scheduler.close()
+
+
+# The twin's kinds of unfit cutting, per reason grading gives (app.cell.grading.REASONS).
+KIND_OF = {"too short": "short", "too long": "long", "bent": "broken", "no cut end": "broken", "crossed": "crossed",
+           "faint": "faint"}
+
+
+def grading_figures(unfit: dict[int, str], planted: set[int], fates: dict[int, tuple[str, str]]) -> dict:
+    """Grading against the twin's truth, over the cuttings whose fate is known (stuck, or ridden off with what the
+    cell said of them): precision (of those rejected, the share unfit) and recall (of those unfit, the share
+    rejected), overall and per kind of unfit (a rejection counts for a kind where its reason names that kind)."""
+    known = planted | set(fates)
+    bad = {i for i in known if i in unfit}
+    rejected = {i: KIND_OF.get(why, why) for i, (what, why) in fates.items() if what == "rejected"}
+
+    def share(num: int, den: int) -> float | None:
+        return num / den if den else None
+
+    out = {"judged": len(known), "unfit": len(bad), "rejected": len(rejected),
+           "precision": share(sum(i in unfit for i in rejected), len(rejected)),
+           "recall": share(sum(i in rejected for i in bad), len(bad)),
+           "unfit_stuck": sorted(unfit[i] for i in bad & planted), "by_kind": {}}
+    for kind in sorted(set(unfit[i] for i in bad) | set(rejected.values())):
+        said = [i for i, k in rejected.items() if k == kind]
+        are = [i for i in bad if unfit[i] == kind]
+        out["by_kind"][kind] = {"unfit": len(are), "rejected": len(said),
+                                "precision": share(sum(unfit.get(i) == kind for i in said), len(said)),
+                                "recall": share(sum(rejected.get(i) == kind for i in are), len(are))}
+    return out
 
 
 def run(cfg: CellConfig, detector, sc: SimConfig, workdir: Path, progress: bool = True,

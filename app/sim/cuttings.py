@@ -8,7 +8,7 @@ v across it in the belt plane, h the height above the belt. All lengths in metre
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -33,6 +33,10 @@ class Cutting:
     petiole_u: float  # distance of the petiole from the cut end along the stem
     parts: tuple[Part, ...]
     mass: float = 0.0025
+    # Where the cut end lies (u, v): (0, 0) but for a stem broken between petiole and cut end, whose lower piece
+    # turned about the break.
+    cut_end: tuple[float, float] = (0.0, 0.0)
+    unfit: str = ""  # the twin's truth: "" fit, else "short", "long" or "broken" (its feeder's "crossed" aside)
 
     @property
     def petiole_local(self) -> np.ndarray:
@@ -41,7 +45,12 @@ class Cutting:
 
     @property
     def stem_end_local(self) -> np.ndarray:
-        return np.array([0.0, 0.0, self.stem_minor / 2])
+        return np.array([self.cut_end[0], self.cut_end[1], self.stem_minor / 2])
+
+    @property
+    def end_distance(self) -> float:
+        """m from the petiole to the cut end, straight (petiole_u, but for a broken stem)."""
+        return float(math.hypot(self.petiole_u - self.cut_end[0], self.cut_end[1]))
 
 
 @dataclass(frozen=True)
@@ -90,12 +99,32 @@ def _shade(rgb: tuple[float, float, float], k: float) -> tuple[float, float, flo
     return tuple(float(np.clip(x * k, 0, 255)) for x in rgb)
 
 
-def sample(rng: np.random.Generator) -> Cutting:
-    """One cutting with the paper's spread: height ~16 cm, stem section D 6.4 mm, d 4.8 mm."""
+# Unfit cuttings' own spreads (petiole → cut end, m; the break's place as a share of it and its angle, rad): well
+# outside the fit spread, as a grader's bin sees them.
+SHORT = (0.022, 0.029)
+LONG = (0.053, 0.065)
+BREAK_AT = (0.35, 0.65)
+BREAK_ANGLE = (math.radians(30), math.radians(55))
+
+
+def _turn(poly: np.ndarray, about: np.ndarray, angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return about + (poly - about) @ np.array([[c, s], [-s, c]])
+
+
+def sample(rng: np.random.Generator, unfit: str = "") -> Cutting:
+    """One cutting with the paper's spread: height ~16 cm, stem section D 6.4 mm, d 4.8 mm; or an unfit one:
+    "short" or "long" between petiole and cut end, or "broken" between them (the lower piece turned)."""
     length = float(np.clip(rng.normal(0.161, 0.009), 0.13, 0.19))
     D = float(np.clip(rng.normal(0.006425, 0.0004), 0.0052, 0.0076))
     d = float(np.clip(rng.normal(0.004799, 0.0003), 0.0040, 0.0058))
     petiole = float(np.clip(rng.normal(0.040, 0.003), 0.032, 0.048))
+    if unfit == "short":
+        petiole = float(rng.uniform(*SHORT))
+    elif unfit == "long":
+        petiole = float(rng.uniform(*LONG))
+    elif unfit not in ("", "broken"):
+        raise ValueError(f"unfit: 'short', 'long' or 'broken', not {unfit!r}")
     green = np.array([88.0, 128.0, 108.0]) * rng.uniform(0.8, 1.2) + rng.normal(0, 6, 3)
     stem_rgb = tuple(np.clip(green * np.array([1.15, 1.18, 0.95]), 0, 255))
     parts: list[Part] = []
@@ -106,8 +135,20 @@ def sample(rng: np.random.Generator) -> Cutting:
         w = rng.uniform(0.0006, 0.0012)
         parts.append(Part(_leaf(np.array([0.0, rng.normal(0, D / 4)]), ang, ln, w, 6), 0.0006,
                           tuple(np.clip(rng.normal([200, 190, 160], 12), 0, 255)), "root", thin=True))
-    # The stem: a flat strip of width D from the cut end to the tip, tapering slightly.
-    u = np.array([0.0, length])
+    # The stem: a flat strip of width D from the cut end to the tip, tapering slightly; a broken one in two, its
+    # lower piece (with the roots) turned about the break.
+    cut_end = (0.0, 0.0)
+    if unfit == "broken":
+        at = petiole * float(rng.uniform(*BREAK_AT))
+        angle = float(rng.uniform(*BREAK_ANGLE)) * float(rng.choice([-1.0, 1.0]))
+        pivot = np.array([at, 0.0])
+        parts = [replace(p, poly=_turn(p.poly, pivot, angle)) for p in parts]
+        lower = np.array([[0.0, D / 2], [at + D / 2, D / 2], [at + D / 2, -D / 2], [0.0, -D / 2]])
+        parts.append(Part(_turn(lower, pivot, angle), d, stem_rgb, "stem"))
+        cut_end = tuple(float(v) for v in _turn(np.array([[0.0, 0.0]]), pivot, angle)[0])
+        u = np.array([at, length])
+    else:
+        u = np.array([0.0, length])
     half = np.array([D / 2, D / 2 * 0.7])
     stem = np.concatenate([np.stack([u, half], 1), np.stack([u[::-1], -half[::-1]], 1)])
     stem_part = Part(stem, d, stem_rgb, "stem")
@@ -135,4 +176,4 @@ def sample(rng: np.random.Generator) -> Cutting:
     parts.extend(leaves_below)
     parts.append(stem_part)
     parts.extend(leaves_above)
-    return Cutting(length, D, d, petiole, tuple(parts))
+    return Cutting(length, D, d, petiole, tuple(parts), cut_end=cut_end, unfit=unfit)

@@ -78,6 +78,9 @@ class SimConfig:
     nudge_probability: float = 0.0  # a cutting pushed aside by the closing jaws (a miss; it lies on)
     # m from one cutting's petiole to the next's as they are laid, drawn uniformly: a worker keeps the belt full
     feed_gap: tuple[float, float] = (0.08, 0.16)
+    # Share of the feed that is unfit (too short, too long, broken, crossed pairs: app.sim.world.UNFIT): the
+    # cell's grading should leave them on the belt
+    unfit: float = 0.1
 
 
 def twin_control(cfg: CellConfig, threaded: bool) -> ControlSettings:
@@ -187,7 +190,7 @@ class TwinPlant:
         self.scale = self.control.bus.scale
         wc = WorldConfig(belt_speed=cfg.belt.speed, belt_ramp_s=cfg.belt.ramp_s, disordered=sc.disordered,
                          drop_probability=sc.drop_probability, nudge_probability=sc.nudge_probability,
-                         feed_gap=sc.feed_gap)
+                         feed_gap=sc.feed_gap, unfit=sc.unfit)
         self.world = World(cfg, wc, np.random.default_rng(sc.seed + 1))
         # The belt already carries cuttings up to just before the pick zone, as on a line that runs.
         self.world.prefill(cfg.belt.pick_x[0] - 0.02)

@@ -12,13 +12,15 @@ from app.sim.cuttings import Placed
 
 
 def scene(rng: np.random.Generator, centre: tuple[float, float], span: tuple[float, float],
-          disordered: bool = False, count: int | None = None, first_ident: int = 0) -> list[Placed]:
-    """Cuttings whose petioles fall inside the rectangle `centre` ± `span`/2 (x along the belt)."""
+          disordered: bool = False, count: int | None = None, first_ident: int = 0,
+          unfit: str = "") -> list[Placed]:
+    """Cuttings whose petioles fall inside the rectangle `centre` ± `span`/2 (x along the belt); `unfit`: each
+    of that kind (app.sim.cuttings.sample)."""
     n = int(count if count is not None else rng.integers(1, 5 if not disordered else 6))
     out: list[Placed] = []
     cx, cy = centre
     for i in range(n):
-        c = cuttings.sample(rng)
+        c = cuttings.sample(rng, unfit)
         if disordered:
             heading = float(rng.uniform(-math.pi, math.pi))
         else:
@@ -26,7 +28,8 @@ def scene(rng: np.random.Generator, centre: tuple[float, float], span: tuple[flo
         for _ in range(30):
             px = cx + rng.uniform(-span[0] / 2, span[0] / 2)
             py = cy + rng.uniform(-span[1] / 2, span[1] / 2)
-            # Place by the petiole: the cut end lies petiole_u behind it.
+            # Place by the petiole: the cutting's own origin (the cut end, but for a broken stem) lies petiole_u
+            # behind it.
             x = px - c.petiole_u * math.cos(heading)
             y = py - c.petiole_u * math.sin(heading)
             clear = all(math.hypot(px - p.petiole(0.0)[0], py - p.petiole(0.0)[1]) > (0.03 if disordered else 0.07)

@@ -24,7 +24,7 @@ import numpy as np
 
 from app.config import CellConfig
 from app.perception.belt import BeltTimeline
-from app.sim import scenes
+from app.sim import cuttings, scenes
 from app.sim.cuttings import Placed
 
 log = logging.getLogger("sim")
@@ -56,6 +56,15 @@ class WorldConfig:
     restock_s: float = 1.0
     # s: ... and takes away one the arm has left lying this long (counted as passed unpicked)
     abandon_s: float = 20.0
+    # Share of the feed that is unfit, drawn evenly among UNFIT: too short or too long between petiole and cut
+    # end, broken between them, or a crossed pair (two laid across each other, their lower stems crossing).
+    unfit: float = 0.0
+
+
+UNFIT = ("short", "long", "broken", "crossed")
+# m: two stems' axes nearer than their half widths and this are touching (the twin's truth of "crossed")
+TOUCH_MARGIN = 0.0015
+REACH = 0.008  # m past the petiole the jaws hold: a stem touching there is in the jaws' way too
 
 
 @dataclass
@@ -81,6 +90,8 @@ class World:
     _feed_left: int = 0
     _empty_since: float | None = None
     _laid_at: float = 0.0
+    # The truth of grading: per cutting ident, why it is unfit (UNFIT), for those that are.
+    unfit: dict[int, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.belt is None:
@@ -108,11 +119,8 @@ class World:
             return
         x = until_x
         while x >= self.wc.feed_x:
-            before = len(self.on_belt)
             self._feed_left += 1
-            self._lay(self.t)
-            p = self.on_belt[before]
-            self.on_belt[before] = Placed(p.cutting, p.x + (x - self.wc.feed_x), p.y, p.heading, p.lift, p.ident)
+            self._lay(self.t, behind=x - self.wc.feed_x)
             x -= self._gap()
         self._next_lay_pos = self.belt_pos + (self.wc.feed_x - x)  # the next one a gap behind the last
 
@@ -149,12 +157,49 @@ class World:
         """A cutting laid at the feeder (in the pick zone by hand), carried `behind` m on since."""
         wc = self.wc
         x = 0.5 * sum(self.cfg.belt.pick_x) if in_zone else wc.feed_x
+        kind = UNFIT[int(self.rng.integers(len(UNFIT)))] if wc.unfit > 0 and self.rng.random() < wc.unfit else ""
         (p,) = scenes.scene(self.rng, (x, wc.belt_y), (0.01, 0.02 if not wc.disordered else 0.05),
-                            wc.disordered, count=1, first_ident=self.fed)
-        self.on_belt.append(Placed(p.cutting, p.x + behind, p.y, p.heading, p.lift, p.ident))
+                            wc.disordered, count=1, first_ident=self.fed, unfit="" if kind == "crossed" else kind)
+        laid = [Placed(p.cutting, p.x + behind, p.y, p.heading, p.lift, p.ident)]
+        if kind == "crossed":
+            laid.append(self._across(laid[0], self.fed + 1))
+        for q in laid:
+            self._touching(q)
+            if q.cutting.unfit:
+                self.unfit[q.ident] = q.cutting.unfit
+            self.on_belt.append(q)
+            self.fed += 1
+            self._feed_left = max(0, self._feed_left - 1)
+        if kind == "crossed":
+            self.unfit.update({q.ident: "crossed" for q in laid})
         self._laid_at = when
-        self.fed += 1
-        self._feed_left -= 1
+
+    def _across(self, a: Placed, ident: int) -> Placed:
+        """A cutting laid over a's lower stem at a steep angle, its own lower stem crossing a's."""
+        c = cuttings.sample(self.rng)
+        heading = a.heading + float(self.rng.choice([-1.0, 1.0]) * self.rng.uniform(math.radians(40), math.radians(90)))
+        at_a = float(self.rng.uniform(0.3, 0.7)) * a.cutting.petiole_u
+        at_b = float(self.rng.uniform(0.3, 0.7)) * c.petiole_u
+        cross = np.array([a.x + at_a * math.cos(a.heading), a.y + at_a * math.sin(a.heading)])
+        x, y = cross - at_b * np.array([math.cos(heading), math.sin(heading)])
+        return Placed(c, float(x), float(y), heading, a.lift + a.cutting.stem_minor * 0.6, ident)
+
+    def _touching(self, new: Placed) -> None:
+        """The truth of crossed stems: a cutting another's stem touches between its cut end and just past its
+        petiole (where the jaws would hold), whether laid so or by chance."""
+        def lower(p: Placed) -> tuple[np.ndarray, np.ndarray]:
+            end, pet = p.stem_end(0.0)[:2], p.petiole(0.0)[:2]
+            return end, pet + REACH * (pet - end) / max(float(np.linalg.norm(pet - end)), 1e-9)
+
+        def whole(p: Placed) -> tuple[np.ndarray, np.ndarray]:
+            tip = p.to_world(np.array([p.cutting.length, 0.0, 0.0]), 0.0)[0, :2]
+            return p.stem_end(0.0)[:2], tip
+
+        for old in self.on_belt:
+            near = 0.5 * (old.cutting.stem_major + new.cutting.stem_major) + TOUCH_MARGIN
+            for a, b in ((new, old), (old, new)):
+                if a.ident not in self.unfit and _segments(*lower(a), *whole(b)) <= near:
+                    self.unfit[a.ident] = "crossed"
 
     def grasp(self, tool: np.ndarray) -> Held | None:
         """Close the jaws at tool pose T_base_tool: the cutting held, or None (missed)."""
@@ -201,7 +246,7 @@ class World:
         down = -tool[:3, 1]  # along the stem towards the cut end
         # The jaws hold `along` above the petiole; the cut end lies petiole_u + along further down, and the push
         # cylinder drives jaws and cutting its stroke further along the tool's stem axis.
-        end = tool[:3, 3] + down * (c.petiole_u + held.along + ins.push_stroke)
+        end = tool[:3, 3] + down * (c.end_distance + held.along + ins.push_stroke)
         surface = self.cfg.tray.origin[2]
         # Where the cell's pose puts the cut end (a medium that does not give way), then the medium's give.
         depth_cell = float(surface - end[2])
@@ -219,3 +264,20 @@ class World:
     def truth(self) -> list[Placed]:
         return list(self.on_belt)
 
+
+def _segments(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray) -> float:
+    """Least distance between the 2-D segments a0–a1 and b0–b1 (the cell's own, app.cell.grading, is not the
+    twin's truth to borrow)."""
+    def point(p: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> float:
+        d = s1 - s0
+        t = float(np.clip((p - s0) @ d / max(float(d @ d), 1e-18), 0.0, 1.0))
+        return float(np.linalg.norm(p - (s0 + t * d)))
+
+    r, s = a1 - a0, b1 - b0
+    den = float(r[0] * s[1] - r[1] * s[0])
+    if abs(den) > 1e-18:
+        q = b0 - a0
+        t, u = float(q[0] * s[1] - q[1] * s[0]) / den, float(q[0] * r[1] - q[1] * r[0]) / den
+        if 0.0 <= t <= 1.0 and 0.0 <= u <= 1.0:
+            return 0.0
+    return min(point(a0, b0, b1), point(a1, b0, b1), point(b0, a0, a1), point(b1, a0, a1))

@@ -1,0 +1,167 @@
+"""Grading, as a grader at the belt would check it: a cutting made for each reason, seen over frames by the real
+detector, localiser and tracker, gets that reason; a fit one gets none; an uncertain one waits; and on the cell,
+an unfit cutting rides off into the reject bin while the fit ones are stuck."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from app import calibration, config
+from app.cell.grading import REASONS, Grader, GradingConfig
+from app.cli import DEFAULT_WEIGHTS
+from app.perception import pipeline
+from app.perception.detector import Detector
+from app.perception.localize import PETIOLE, STEM_END
+from app.sim import cell, cuttings, render, truth
+from app.sim.cuttings import Placed
+
+
+@pytest.fixture(scope="module")
+def detector():
+    return Detector.open(DEFAULT_WEIGHTS)
+
+
+@pytest.fixture(scope="module")
+def seen(cfg):
+    """Frames of the twin's true camera through the cell's calibrated perception."""
+    rend = render.Renderer(truth.CAMERA, truth.T_BASE_CAMERA, cfg.belt.height, seed=5)
+    loc = pipeline.localizer(cfg, calibration.load_camera(), calibration.load_handeye().T_base_camera)
+    return rend, loc
+
+
+class Det:
+    def __init__(self, cls: int, conf: float, grasp) -> None:
+        self.cls, self.conf, self.grasp = cls, conf, (float(grasp[0]), float(grasp[1]))
+        self.box = (self.grasp[0] - 10, self.grasp[1] - 10, self.grasp[0] + 10, self.grasp[1] + 10)
+
+
+def _verdicts(cfg, seen, placed: list[Placed], detect, frames: int = 8) -> dict[int, str | None]:
+    """The grader's verdict on the track of each cutting's petiole ("no track" where none is), after `frames`
+    frames of the belt carrying them 1 cm a frame."""
+    rend, loc = seen
+    rng = np.random.default_rng(7)
+    tracker = pipeline.tracker(cfg)
+    tracker.belt.command(0.0, True)
+    grader = Grader(GradingConfig.from_config(cfg))
+    speed = cfg.belt.speed
+    for k in range(frames):
+        t = 0.2 * k + 1.0  # the belt at full speed since 0
+        dx = speed * (t - 0.5 * cfg.belt.ramp_s)
+        moved = [Placed(p.cutting, p.x + dx, p.y, p.heading, p.lift, p.ident) for p in placed]
+        frame, truths = rend.render(moved, rng)
+        tracker.update(loc.observe(detect(frame, truths), frame.depth, t, frame.rgb), t)
+    out: dict[int, str | None] = {}
+    tracks = tracker.tracks()
+    bh = cfg.belt.height
+    for p in placed:
+        at = p.petiole(bh)[:2] + np.array([speed * (0.2 * (frames - 1) + 1.0 - 0.5 * cfg.belt.ramp_s), 0.0])
+        t = min(tracks, key=lambda t: float(np.linalg.norm(t.xy - at)))
+        out[p.ident] = grader.judge(t, tracks) if np.linalg.norm(t.xy - at) < 0.005 else "no track"
+    return out
+
+
+def _lay(c: cuttings.Cutting, x: float, y: float, heading: float, ident: int, lift: float = 0.0) -> Placed:
+    """Laid by its petiole at (x, y)."""
+    return Placed(c, x - c.petiole_u * math.cos(heading), y - c.petiole_u * math.sin(heading), heading, lift, ident)
+
+
+def test_each_unfit_cutting_gets_its_reason_and_the_fit_ones_none(cfg, seen, detector):
+    rng = np.random.default_rng(11)
+    # Side by side across the belt, 3 cm apart: no stem near another's.
+    placed = [_lay(cuttings.sample(rng), -0.20, 0.26, 0.0, 0),
+              _lay(cuttings.sample(rng, "short"), -0.05, 0.29, math.pi, 1),
+              _lay(cuttings.sample(rng, "long"), 0.10, 0.32, 0.0, 2),
+              _lay(cuttings.sample(rng, "broken"), -0.12, 0.35, math.pi, 3),
+              _lay(cuttings.sample(rng), 0.06, 0.38, math.pi, 4)]
+
+    def detect(frame, truths):
+        return detector.detect(frame.rgb)
+
+    got = _verdicts(cfg, seen, placed, detect)
+    assert got == {0: None, 1: "too short", 2: "too long", 3: "bent", 4: None}
+
+
+def test_a_crossed_pair_is_rejected_both_and_a_neighbour_beside_it_is_not(cfg, seen, detector):
+    """b lies across a's bare stem, 2 cm below a's petiole, on top of it; c lies 18 cm on."""
+    rng = np.random.default_rng(6)
+    ca, cb = cuttings.sample(rng), cuttings.sample(rng)
+    a = _lay(ca, -0.10, 0.31, 0.0, 0)
+    up = np.array([0.0, 1.0])
+    b = Placed(cb, -0.12, 0.31 - 0.015, math.pi / 2, ca.stem_minor * 0.6, 1)
+    c = _lay(cuttings.sample(rng), 0.08, 0.31, math.pi, 2)
+
+    def detect(frame, truths):
+        return detector.detect(frame.rgb)
+
+    assert np.linalg.norm(b.stem_end(0.0)[:2] + 0.015 * up - a.to_world(np.array([a.cutting.petiole_u - 0.02, 0, 0]),
+                                                                        0.0)[0, :2]) < 1e-9
+    assert _verdicts(cfg, seen, [a, b, c], detect) == {0: "crossed", 1: "crossed", 2: None}
+
+
+def test_a_faint_petiole_and_a_cut_end_never_seen_are_rejected(cfg, seen):
+    """What the detector saw, set: one cutting seen only faintly, one whose cut end was never found."""
+    rng = np.random.default_rng(3)
+    placed = [_lay(cuttings.sample(rng), -0.15, 0.27, 0.0, 0), _lay(cuttings.sample(rng), 0.0, 0.31, 0.0, 1),
+              _lay(cuttings.sample(rng), 0.15, 0.35, 0.0, 2)]
+
+    def detect(frame, truths):
+        dets = []
+        for tr in truths:
+            dets.append(Det(PETIOLE, 0.3 if tr.ident == 0 else 0.9, tr.petiole_px))
+            if tr.ident != 1:
+                dets.append(Det(STEM_END, 0.9, tr.stem_end_px))
+        return dets
+
+    assert _verdicts(cfg, seen, placed, detect) == {0: "faint", 1: "no cut end", 2: None}
+
+
+def test_a_cutting_is_judged_only_once_frames_could_show_it(cfg, seen):
+    """Two frames are not enough to say a cut end is missing, nor a length known too loosely to be out of range."""
+    rng = np.random.default_rng(3)
+    placed = [_lay(cuttings.sample(rng, "short"), -0.10, 0.28, 0.0, 0), _lay(cuttings.sample(rng), 0.05, 0.34, 0.0, 1)]
+
+    def detect(frame, truths):
+        return [Det(PETIOLE, 0.9, tr.petiole_px) for tr in truths] + [
+            Det(STEM_END, 0.9, tr.stem_end_px) for tr in truths if tr.ident == 0]
+
+    assert _verdicts(cfg, seen, placed, detect, frames=3) == {0: None, 1: None}
+    assert _verdicts(cfg, seen, placed, detect, frames=8) == {0: "too short", 1: "no cut end"}
+
+
+def test_grading_config_switches_each_criterion_off(tmp_path, cfg):
+    path = tmp_path / "cell.toml"
+    text = config.DEFAULT_PATH.read_text(encoding="utf-8")
+    path.write_text(text.replace("length_range = [0.032, 0.048]", "length_range = false")
+                    .replace("min_confidence = 0.4", "min_confidence = false"), encoding="utf-8")
+    g = GradingConfig.from_config(config.load(path))
+    assert g.length_range is None and g.min_confidence is None and g.touch == 0.008
+    path.write_text(text.replace("length_range = [0.032, 0.048]", "length_range = [0.05, 0.03]"), encoding="utf-8")
+    with pytest.raises(config.ConfigError, match="grading.length_range"):
+        GradingConfig.from_config(config.load(path))
+    assert set(REASONS) == {"too short", "too long", "no cut end", "crossed", "bent", "faint"}
+
+
+def test_an_unfit_cutting_rides_off_into_the_reject_bin_and_the_fit_ones_are_stuck(cfg, detector, tmp_path):
+    r = cell.TwinRun(cfg, detector, cell.SimConfig(cuttings=2, seed=3, unfit=0.0), tmp_path)
+    try:
+        # The first cutting to reach the pick zone is made short (laid by its petiole where it lay).
+        w = r.world
+        first = max(w.on_belt, key=lambda p: p.petiole(0.0)[0])
+        short = cuttings.sample(np.random.default_rng(1), "short")
+        pet = first.petiole(0.0)
+        w.on_belt[w.on_belt.index(first)] = replace(
+            first, cutting=short, x=float(pet[0] - short.petiole_u * math.cos(first.heading)),
+            y=float(pet[1] - short.petiole_u * math.sin(first.heading)))
+        w.unfit[first.ident] = "short"
+        r.start()
+        assert r.until(lambda: r.done() and first.ident in r.fates, 300.0)
+        rep = r.report()
+    finally:
+        r.close()
+    assert rep["planted"] == 2 and first.ident not in {res["ident"] for res in r.plant.results}
+    # Nothing else was graded out: a faint track (a leaf taken for a petiole) is not counted as a cutting.
+    assert rep["rejected_by_reason"] == {"too short": 1}
+    assert r.fates[first.ident] == ("rejected", "too short")
+    assert rep["grading"]["precision"] == 1.0 and rep["grading"]["by_kind"]["short"]["recall"] == 1.0
