@@ -271,9 +271,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from app.record import commands, reader
 
     _recording(lambda: reader.Recording.open(args.file))
+    grading = None
+    if args.grading:
+        from app.cell.grading import GradingConfig
+
+        grading = GradingConfig.from_config(load_config(args.grading))
     detector = open_detector(args.weights)
     return _recording(lambda: commands.replay(args.file, detector, args.weights or str(DEFAULT_WEIGHTS),
-                                              args.report, args.fast))
+                                              args.report, args.fast, grading))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -352,6 +357,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--weights", help=f"detector weights (default {DEFAULT_WEIGHTS})")
     s.add_argument("--report", metavar="FILE.json")
     s.add_argument("--fast", action="store_true", help="as fast as possible, not at the recorded pace")
+    s.add_argument("--grading", metavar="CELL.toml",
+                   help="judge the frames by this configuration's [grading], not the recorded one's")
     s.set_defaults(func=cmd_replay)
     return p
 

@@ -27,7 +27,7 @@ def cfg():
 
 
 def test_a_drive_that_will_not_enable_leaves_no_thread_running_and_no_drive_enabled(cfg, tmp_path):
-    plant = TwinPlant(cfg, SimConfig(), threaded=True)
+    plant = TwinPlant(cfg, SimConfig(unfit=0.0), threaded=True)
     cell = Cell(cfg, twin_parts(plant), NoDetector(), shipped_calibration(), tmp_path)
     plant.drives.lose_link(2)  # J3's connector comes loose after boot: it never reports Operation Enabled
     with pytest.raises(StartError, match="drives"):
@@ -39,7 +39,7 @@ def test_a_drive_that_will_not_enable_leaves_no_thread_running_and_no_drive_enab
 
 
 def test_a_failed_boot_closes_nothing_it_did_not_open_and_says_which_node(cfg, tmp_path):
-    plant = TwinPlant(cfg, SimConfig(), threaded=False)
+    plant = TwinPlant(cfg, SimConfig(unfit=0.0), threaded=False)
     plant.drives.lose_link(0)
     plant.drives.step()  # the cut takes effect before the master's boot
     try:
@@ -51,7 +51,7 @@ def test_a_failed_boot_closes_nothing_it_did_not_open_and_says_which_node(cfg, t
 
 
 def test_the_lockstep_cell_enables_holds_and_steps_at_the_control_period(cfg, tmp_path):
-    plant = TwinPlant(cfg, SimConfig(), threaded=False)
+    plant = TwinPlant(cfg, SimConfig(unfit=0.0), threaded=False)
     cell = Cell(cfg, twin_parts(plant), NoDetector(), shipped_calibration(), tmp_path)
     sched = Lockstep(cell, plant, frame_rate=5.0, latency=0.06)
     try:

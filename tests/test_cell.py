@@ -27,8 +27,8 @@ SPACED = (0.16, 0.18)
 
 @pytest.fixture(scope="module")
 def short_run(detector, tmp_path_factory):
-    return cell.run(config.load(), detector, cell.SimConfig(cuttings=2, seed=3), tmp_path_factory.mktemp("a"),
-                    progress=False)
+    return cell.run(config.load(), detector, cell.SimConfig(cuttings=2, seed=3, unfit=0.0),
+                    tmp_path_factory.mktemp("a"), progress=False)
 
 
 def test_a_short_run_sticks_its_cuttings(short_run):
@@ -43,7 +43,7 @@ def test_a_short_run_sticks_its_cuttings(short_run):
 
 
 def test_the_same_seed_gives_the_same_report(short_run, detector, tmp_path):
-    again = cell.run(config.load(), detector, cell.SimConfig(cuttings=2, seed=3), tmp_path, progress=False)
+    again = cell.run(config.load(), detector, cell.SimConfig(cuttings=2, seed=3, unfit=0.0), tmp_path, progress=False)
     assert json.dumps(again, sort_keys=True) == json.dumps(short_run, sort_keys=True)  # NaN-safe equality
 
 
@@ -51,14 +51,15 @@ def test_a_stopped_belt_is_served_by_hand_and_its_cuttings_stuck(detector, tmp_p
     # The belt still: a cutting laid in the pick zone each time the last was taken.
     cfg = config.load()
     still = replace(cfg, belt=replace(cfg.belt, speed=0.0))
-    rep = cell.run(still, detector, cell.SimConfig(cuttings=3, seed=0, time_limit=60.0), tmp_path, progress=False)
+    rep = cell.run(still, detector, cell.SimConfig(cuttings=3, seed=0, time_limit=60.0, unfit=0.0), tmp_path,
+                   progress=False)
     assert rep["handled"] == 3 and rep["planted"] == 3 and rep["passed_unpicked"] == 0
     assert max(rep["grasp_err_mm"].values()) < 3.0
 
 
 def test_a_cutting_that_falls_from_the_gripper_is_counted_and_the_cell_goes_on(detector, tmp_path):
-    rep = cell.run(config.load(), detector, cell.SimConfig(cuttings=2, seed=5, drop_probability=1.0), tmp_path,
-                   progress=False)
+    rep = cell.run(config.load(), detector, cell.SimConfig(cuttings=2, seed=5, drop_probability=1.0, unfit=0.0),
+                   tmp_path, progress=False)
     assert rep["handled"] == 2 and rep["planted"] == 0 and rep["missed_pct"] == 100.0
     assert math.isnan(rep["depth_ok_pct"])  # nothing reached the tray
     book = (tmp_path / "traybook.json").read_text()
@@ -79,7 +80,7 @@ def test_pause_holds_between_cuttings_and_a_full_tray_waits_for_tray_replaced(de
 
     base = config.load()
     cfg = replace(base, tray=replace(base.tray, rows=1, cols=2))  # a two-cell tray fills after two cuttings
-    c = cell.TwinRun(cfg, detector, cell.SimConfig(cuttings=3, seed=4), tmp_path)
+    c = cell.TwinRun(cfg, detector, cell.SimConfig(cuttings=3, seed=4, unfit=0.0), tmp_path)
     try:
         cy = c.cycle
         c.start()
@@ -106,7 +107,7 @@ def test_pause_holds_between_cuttings_and_a_full_tray_waits_for_tray_replaced(de
 def test_a_grasp_that_closes_on_nothing_is_counted_the_jaws_rise_clear_and_the_cell_goes_on(detector, tmp_path):
     # A finger pushes every cutting aside as the jaws close: each grasp, and each second try, closes on nothing.
     c = cell.TwinRun(config.load(), detector, cell.SimConfig(cuttings=2, seed=0, nudge_probability=1.0,
-                                                             feed_gap=SPACED), tmp_path)
+                                                             feed_gap=SPACED, unfit=0.0), tmp_path)
     played = []
     play = c.arm.play
     c.arm.play = lambda traj: (played.append((len(c.cycle.records), traj)), play(traj))[1]
@@ -127,13 +128,13 @@ def test_a_grasp_that_closes_on_nothing_is_counted_the_jaws_rise_clear_and_the_c
     traj = next(t for n, t in played if n == 1)
     ts = np.linspace(0.0, traj.duration, 400)
     tcp = np.array([fk(c.model, q)[:3, 3] for q in traj.sample_many(ts)[0]])
-    rising = tcp[: int(np.argmax(tcp[:, 2] >= tcp[0, 2] + 0.03))]
-    assert len(rising) > 1 and np.linalg.norm(rising[:, :2] - tcp[0, :2], axis=1).max() < 0.005
+    rising = tcp[: int(np.argmax(tcp[:, 2] >= tcp[0, 2] + 0.7 * c.cycle.cc.retract))]
+    assert len(rising) > 1 and np.linalg.norm(rising[:, :2] - tcp[0, :2], axis=1).max() < 0.002
 
 
 def test_a_cutting_pushed_aside_by_the_jaws_is_found_again_and_stuck(detector, tmp_path):
     c = cell.TwinRun(config.load(), detector, cell.SimConfig(cuttings=2, seed=0, nudge_probability=1.0,
-                                                             feed_gap=SPACED), tmp_path)
+                                                             feed_gap=SPACED, unfit=0.0), tmp_path)
     try:
         c.start()
         assert _until(c, lambda: len(c.cycle.records) == 1, 30.0)  # the first grasp pushed it aside
@@ -150,7 +151,7 @@ def test_a_cutting_pushed_aside_by_the_jaws_is_found_again_and_stuck(detector, t
 
 def test_the_cell_holds_the_belt_for_a_cutting_it_cannot_reach_in_time_and_none_passes_unpicked(detector, tmp_path):
     # Cuttings laid closer than the arm takes them: the belt is the buffer, and the cell runs it.
-    sc = cell.SimConfig(cuttings=4, seed=1, feed_gap=(0.12, 0.12))
+    sc = cell.SimConfig(cuttings=4, seed=1, feed_gap=(0.12, 0.12), unfit=0.0)
     c = cell.TwinRun(config.load(), detector, sc, tmp_path)
     stood = []
     try:
@@ -170,7 +171,7 @@ def test_the_cell_holds_the_belt_for_a_cutting_it_cannot_reach_in_time_and_none_
 
 def test_a_cutting_the_cell_refuses_rides_off_the_belt_and_the_report_says_why(detector, tmp_path):
     cfg = config.load()
-    c = cell.TwinRun(cfg, detector, cell.SimConfig(cuttings=2, seed=2, feed_gap=(0.16, 0.16)), tmp_path)
+    c = cell.TwinRun(cfg, detector, cell.SimConfig(cuttings=2, seed=2, feed_gap=(0.16, 0.16), unfit=0.0), tmp_path)
     w = c.world
     first = max(w.on_belt, key=lambda p: p.x)  # the most downstream: laid beyond the pick zone's far side
     w.on_belt[w.on_belt.index(first)] = replace(first, y=first.y + (cfg.belt.pick_y[1] - cfg.belt.pick_y[0]))

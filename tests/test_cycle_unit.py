@@ -58,7 +58,7 @@ class FakeTracks:
         self.belt = BeltTimeline(0.2, running=False)
         cov = np.diag([1e-8, 1e-8, 1e-8, 1e-8])
         self._tracks = {i: TrackState(i, 0.0, np.array([x, y]), np.array([0.05, 0.0]), 0.0, 0.01, cov, 10, 0,
-                                      True, z, stem, 0.0002) for i, x in enumerate(xs)}
+                                      True, z, stem, 0.0002, 0.9, 10, 1.0) for i, x in enumerate(xs)}
         self.retired: list[int] = []
         self.disturbed: list[int] = []
 

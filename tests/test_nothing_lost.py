@@ -166,7 +166,7 @@ def test_a_full_disk_mid_tray_ends_in_the_controlled_stop_with_valves_safe(tmp_p
 
     monkeypatch.setattr(traybook, "write_atomic", fill_up)
     with pytest.raises(OSError, match="No space"):
-        sim_cell.run(cfg, detector, sim_cell.SimConfig(cuttings=2, seed=3), tmp_path / "w", progress=False)
+        sim_cell.run(cfg, detector, sim_cell.SimConfig(cuttings=2, seed=3, unfit=0.0), tmp_path / "w", progress=False)
     assert seen == {"cylinder": False, "belt": False, "mode": Mode.FAULTED}
 
 

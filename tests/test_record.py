@@ -70,7 +70,7 @@ def sim_recording(cfg, tmp_path_factory):
     path = tmp / "run.mcap"
     det = PixelKeyedDetector()
     rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
-    cell = sim_cell.TwinRun(cfg, det, sim_cell.SimConfig(cuttings=1, seed=4), tmp / "work", sink=rec)
+    cell = sim_cell.TwinRun(cfg, det, sim_cell.SimConfig(cuttings=1, seed=4, unfit=0.0), tmp / "work", sink=rec)
     det.watch(cell.camera)
     cell.start()
     try:
@@ -195,7 +195,7 @@ def test_a_replay_goes_for_a_missed_cutting_again_as_the_cell_did(cfg, tmp_path)
     det = PixelKeyedDetector()
     rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
     cell = sim_cell.TwinRun(cfg, det, sim_cell.SimConfig(cuttings=2, seed=4, nudge_probability=1.0,
-                                                            feed_gap=(0.16, 0.18)), tmp_path / "w", sink=rec)
+                                                            feed_gap=(0.16, 0.18), unfit=0.0), tmp_path / "w", sink=rec)
     det.watch(cell.camera)
     cell.start()
     try:
@@ -472,3 +472,38 @@ def test_a_hostile_record_or_attachment_is_one_line_naming_it(small_recording, t
     assert cli.main(["replay", str(bad), "--fast"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "Traceback" not in err[0] and str(bad) in err[0] and says in err[0], err
+
+
+def test_a_replay_judges_the_recorded_frames_by_another_grading_rule(cfg, tmp_path):
+    """A grower widens the length range after a shift: the replay of its recording says which cuttings the new
+    rule would have stuck, and with the recorded rule it gives the recorded verdicts."""
+    import math
+    from dataclasses import replace as with_
+
+    from app.cell.grading import GradingConfig
+    from app.perception.detector import Detector
+    from app.sim import cuttings
+
+    det = Detector.open(cli.DEFAULT_WEIGHTS)
+    path = tmp_path / "graded.mcap"
+    rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
+    r = sim_cell.TwinRun(cfg, det, sim_cell.SimConfig(cuttings=1, seed=3, unfit=0.0), tmp_path / "work", sink=rec)
+    try:
+        w = r.world
+        first = max(w.on_belt, key=lambda p: p.petiole(0.0)[0])
+        short = cuttings.sample(np.random.default_rng(1), "short")
+        pet = first.petiole(0.0)
+        w.on_belt[w.on_belt.index(first)] = with_(
+            first, cutting=short, x=float(pet[0] - short.petiole_u * math.cos(first.heading)),
+            y=float(pet[1] - short.petiole_u * math.sin(first.heading)))
+        r.start()
+        assert r.until(lambda: r.done() and first.ident in r.fates, 300.0)
+    finally:
+        r.close()
+        rec.close()
+    assert r.fates[first.ident] == ("rejected", "too short")
+    same = replay.replay(path, det, sha256(cli.DEFAULT_WEIGHTS))["grading"]
+    assert same["recorded"] >= 1 and same["same"] == same["recorded"] == same["replayed"]
+    wide = replay.replay(path, det, sha256(cli.DEFAULT_WEIGHTS), grading=GradingConfig(length_range=(0.02, 0.05)))
+    assert {"recorded": "too short", "replayed": None} in [
+        {k: d[k] for k in ("recorded", "replayed")} for d in wide["grading"]["differing"]]

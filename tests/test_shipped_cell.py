@@ -30,7 +30,7 @@ def detector():
 def live(detector, tmp_path):
     cfg = config.load()
     with cell.detector_threads(cfg, threaded=True):
-        r = cell.TwinRun(cfg, detector, cell.SimConfig(cuttings=3, seed=3), tmp_path, threaded=True)
+        r = cell.TwinRun(cfg, detector, cell.SimConfig(cuttings=3, seed=3, unfit=0.0), tmp_path, threaded=True)
         try:
             yield r
         finally:

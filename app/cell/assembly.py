@@ -120,7 +120,9 @@ class Cell:
 
     def observe(self, got: Perceived) -> None:
         """A frame's observations into the tracker (the cell's thread only)."""
-        self.sink.tracks(got.stamp, self.tracker.update(got.observations, got.stamp))
+        tracks = self.tracker.update(got.observations, got.stamp)
+        self.sink.tracks(got.stamp, tracks)
+        self.cycle.grade(tracks)
 
     def step(self, now: float) -> None:
         """The cell's part of a control period: the loop's status recorded, one step of the cycle."""

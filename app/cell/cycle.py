@@ -414,6 +414,12 @@ class Cycle:
                 log.info("cutting (track %d) left the pick zone unstuck: %s", ident, why)
         self._last_seen = seen
 
+    def grade(self, tracks: list[TrackState]) -> None:
+        """Each frame's tracks judged (a replay judges the same frames the same way)."""
+        for t in tracks:
+            if t.ident not in self._taken:
+                self.grader.judge(t, tracks)
+
     def _announce(self, tracks: list[TrackState]) -> None:
         """Each new verdict into the recording (/cell/cutting, outcome rejected), with what it was judged on, so
         that a replay can judge the same frames by another rule."""

@@ -19,7 +19,7 @@ def info(path: str, as_json: bool) -> int:
     return 0 if d["closed_cleanly"] else 1
 
 
-def replay(path: str, detector, weights: str, report_path: str | None, fast: bool) -> int:
+def replay(path: str, detector, weights: str, report_path: str | None, fast: bool, grading=None) -> int:
     from app.files import OutputError, check_writable, write_atomic
     from app.record import replay as rp
     from app.record.recorder import sha256
@@ -30,7 +30,7 @@ def replay(path: str, detector, weights: str, report_path: str | None, fast: boo
             check_writable(report_path, "app replay: --report")
     except OutputError as e:
         raise UsageError(str(e)) from None
-    rep = rp.replay(path, detector, sha256(weights), fast=fast, progress=True)
+    rep = rp.replay(path, detector, sha256(weights), fast=fast, progress=True, grading=grading)
     print(rp.format_report(rep))
     if report_path:
         write_atomic(report_path, json.dumps(rep, indent=1))

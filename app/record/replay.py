@@ -231,10 +231,13 @@ def compare_detections(recorded: list[dict], replayed: list[dict]) -> tuple[list
     return gained, lost, shifts
 
 
-def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, progress: bool = False) -> dict:
-    """Replay a recording through `detector` (weights with SHA-256 `weights_sha`). The report's keys
-    other than `timing` depend only on the file and the weights."""
+def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, progress: bool = False,
+           grading=None) -> dict:
+    """Replay a recording through `detector` (weights with SHA-256 `weights_sha`); its tracks are graded by
+    `grading` (an app.cell.grading.GradingConfig; default the recorded configuration's). The report's keys
+    other than `timing` depend only on the file, the weights and the grading."""
     from app.cell.assembly import make_cycle
+    from app.cell.grading import Grader
     from app.kinematics.model import ArmModel
 
     rec = Recording.open(path)
@@ -247,6 +250,8 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
     # The choice needs neither an arm nor a tray book: tracks, joints and times only; the cell's geometry
     # (the camera's mount where the recorded calibration puts it) refuses what the live cell refused.
     cycle = make_cycle(cfg, ArmModel.from_config(cfg), None, _Untaken(tracker, taken), None, ctx.T_base_camera)
+    if grading is not None:
+        cycle.grader = cycle.targets.grader = Grader(grading)
     pending = [t for t in ctx.targets if "q_from" in t and "leave_s" in t and "tracks_stamp" in t]
     target_rows: list[dict] = []
     belt_events = list(ctx.belt)
@@ -310,7 +315,10 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
                     tracker.disturb(ident)
                     taken.discard(ident)
             belt_until(frame.stamp)
-            tracker.update(got.observations, frame.stamp)
+            tracks = tracker.update(got.observations, frame.stamp)
+            for t in tracks:  # as the cell judges every track it might choose
+                if t.ident not in taken:
+                    cycle.grader.judge(t, tracks)
             t2 = time.perf_counter()
             det_ms.append(got.detect_s * 1e3)
             chain_ms.append((got.chain_s - got.detect_s + t2 - t1) * 1e3)
@@ -340,7 +348,10 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
     by_start = {(r["recorded_track"], r["stamp"]): r for r in target_rows}
     missed = [{"track": c["track"], "cell": c.get("cell"), "outcome": c["outcome"],
                "replayed_target_error_m": by_start.get((c["track"], c.get("t_start")), {}).get("error_m")}
-              for c in ctx.cuttings if c.get("outcome") != "planted"]
+              for c in ctx.cuttings if c.get("outcome") not in ("planted", "rejected")]
+    recorded_verdicts = {int(c["track"]): str(c.get("reason", "")) for c in ctx.cuttings
+                         if c.get("outcome") == "rejected"}
+    replayed_verdicts = dict(cycle.grader.verdict)
 
     def q(v: list[float], p: float) -> float | None:
         return float(np.percentile(v, p)) if v else None
@@ -358,7 +369,14 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
         "targets": {"recorded": len(ctx.targets), "compared": len(target_rows),
                     "same_track": sum(r["recorded_track"] == r["replayed_track"] for r in target_rows),
                     "max_error_m": max(errors, default=None), "list": target_rows},
-        "cuttings": {"recorded": len(ctx.cuttings),
+        # The recorded verdicts against the replay's (by track: the same frames make the same tracks).
+        "grading": {"recorded": len(recorded_verdicts), "replayed": len(replayed_verdicts),
+                    "same": sum(replayed_verdicts.get(k) == v for k, v in recorded_verdicts.items()),
+                    "differing": [{"track": k, "recorded": recorded_verdicts.get(k),
+                                   "replayed": replayed_verdicts.get(k)}
+                                  for k in sorted(set(recorded_verdicts) | set(replayed_verdicts))
+                                  if recorded_verdicts.get(k) != replayed_verdicts.get(k)]},
+        "cuttings": {"recorded": sum(c.get("outcome") != "rejected" for c in ctx.cuttings),
                      "planted": sum(c.get("outcome") == "planted" for c in ctx.cuttings), "not_planted": missed},
         "timing": {"detector_ms_median": q(det_ms, 50), "detector_ms_p95": q(det_ms, 95),
                    "localize_track_ms_median": q(chain_ms, 50)},
@@ -393,6 +411,13 @@ def format_report(r: dict) -> str:
         e = m["replayed_target_error_m"]
         lines.append(f"  track {m['track']} ({m['outcome']}): the replayed target is "
                      + ("not chosen" if e is None else f"{1000 * e:.3f} mm from the recorded one"))
+    g = r["grading"]
+    if g["recorded"] or g["replayed"]:
+        lines.append(f"graded out: {g['recorded']} recorded, {g['replayed']} now, {g['same']} the same track for the "
+                     "same reason")
+        for m in g["differing"]:
+            lines.append(f"  track {m['track']}: recorded {m['recorded'] or 'stuck or refused'}, now "
+                         f"{m['replayed'] or 'in spec'}")
     if tm["detector_ms_median"] is not None:
         lines.append(f"per frame: detector {tm['detector_ms_median']:.1f} ms median ({tm['detector_ms_p95']:.1f} "
                      f"p95), localiser + tracker {tm['localize_track_ms_median']:.2f} ms")

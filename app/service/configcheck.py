@@ -9,14 +9,15 @@ from pathlib import Path
 
 from app import calibration, config
 from app.cell.cycle import CycleConfig
+from app.cell.grading import GradingConfig
 from app.control import rtcore
 from app.control.settings import ControlSettings
 from app.record.recorder import RecordingSettings
 from app.service import settings as service_settings
 
 # Sections some part of the cell reads; another one is most likely a typo and is named on stderr.
-KNOWN_SECTIONS = ("arm", "tool", "layout", "insertion", "motion", "bus", "valves", "control", "service", "camera",
-                  "recording")
+KNOWN_SECTIONS = ("arm", "tool", "layout", "insertion", "motion", "grading", "bus", "valves", "control", "service",
+                  "camera", "recording")
 
 
 def check(path: Path | str) -> str:
@@ -25,6 +26,7 @@ def check(path: Path | str) -> str:
     control = ControlSettings.from_config(cfg)  # bus, valves, control
     svc = service_settings.from_config(cfg)  # service, camera
     cycle = CycleConfig.from_config(cfg)  # motion
+    GradingConfig.from_config(cfg)  # grading
     RecordingSettings.from_config(cfg)  # recording
     stream = _stream(cfg.path, control)
     calibration.load_camera(svc.camera_calibration)
