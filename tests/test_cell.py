@@ -129,7 +129,8 @@ def test_a_grasp_that_closes_on_nothing_is_counted_the_jaws_rise_clear_and_the_c
     ts = np.linspace(0.0, traj.duration, 400)
     tcp = np.array([fk(c.model, q)[:3, 3] for q in traj.sample_many(ts)[0]])
     rising = tcp[: int(np.argmax(tcp[:, 2] >= tcp[0, 2] + 0.7 * c.cycle.cc.retract))]
-    assert len(rising) > 1 and np.linalg.norm(rising[:, :2] - tcp[0, :2], axis=1).max() < 0.002
+    # within the jaws' margin each side of the stem (12.5 mm open about a 6.4 mm stem)
+    assert len(rising) > 1 and np.linalg.norm(rising[:, :2] - tcp[0, :2], axis=1).max() < 0.003
 
 
 def test_a_cutting_pushed_aside_by_the_jaws_is_found_again_and_stuck(detector, tmp_path):
@@ -151,8 +152,11 @@ def test_a_cutting_pushed_aside_by_the_jaws_is_found_again_and_stuck(detector, t
 
 def test_the_cell_holds_the_belt_for_a_cutting_it_cannot_reach_in_time_and_none_passes_unpicked(detector, tmp_path):
     # Cuttings laid closer than the arm takes them: the belt is the buffer, and the cell runs it.
+    # In a row this tight the tips lie beside the next cutting's petiole: grading is not what this is about.
+    cfg = config.load()
+    cfg = replace(cfg, tables={**cfg.tables, "grading": {**cfg.tables["grading"], "enabled": False}})
     sc = cell.SimConfig(cuttings=4, seed=1, feed_gap=(0.12, 0.12), unfit=0.0)
-    c = cell.TwinRun(config.load(), detector, sc, tmp_path)
+    c = cell.TwinRun(cfg, detector, sc, tmp_path)
     stood = []
     try:
         c.start()

@@ -109,7 +109,7 @@ def test_a_faint_petiole_and_a_cut_end_never_seen_are_rejected(cfg, seen):
     def detect(frame, truths):
         dets = []
         for tr in truths:
-            dets.append(Det(PETIOLE, 0.3 if tr.ident == 0 else 0.9, tr.petiole_px))
+            dets.append(Det(PETIOLE, 0.26 if tr.ident == 0 else 0.9, tr.petiole_px))
             if tr.ident != 1:
                 dets.append(Det(STEM_END, 0.9, tr.stem_end_px))
         return dets
@@ -134,7 +134,7 @@ def test_grading_config_switches_each_criterion_off(tmp_path, cfg):
     path = tmp_path / "cell.toml"
     text = config.DEFAULT_PATH.read_text(encoding="utf-8")
     path.write_text(text.replace("length_range = [0.032, 0.048]", "length_range = false")
-                    .replace("min_confidence = 0.4", "min_confidence = false"), encoding="utf-8")
+                    .replace("min_confidence = 0.3", "min_confidence = false"), encoding="utf-8")
     g = GradingConfig.from_config(config.load(path))
     assert g.length_range is None and g.min_confidence is None and g.touch == 0.008
     path.write_text(text.replace("length_range = [0.032, 0.048]", "length_range = [0.05, 0.03]"), encoding="utf-8")

@@ -48,6 +48,8 @@ from app.record.sink import NullSink, Sink
 
 log = logging.getLogger("cell")
 
+SAME_STEM_LENGTH = 0.09  # m up the stem from a petiole where another petiole is of the same cutting (the tracker's)
+
 class CellState(Named):
     IDLE = "idle"
     HOMING = "homing"
@@ -207,6 +209,9 @@ class Cycle:
         self.left: dict[int, str] = {}
         self.rejected: dict[int, str] = {}
         self.left_xy: dict[int, tuple[float, float]] = {}
+        self._left_yaw: dict[int, float] = {}
+        self._yaw_seen: dict[int, float] = {}
+        self._same: set[int] = set()  # tracks on the stem of a cutting counted as it left
         self._announced: set[int] = set()  # verdicts recorded
         self._last_seen: dict[int, float] = {}
         self._gone: set[int] = set()  # tracks whose cutting the gripper took
@@ -397,22 +402,65 @@ class Cycle:
         self._real.update(t.ident for t in tracks if t.confirmed)
         self._announce(tracks)
         seen = {t.ident: (float(t.xy[0]), float(t.xy[1])) for t in tracks}
+        yaws = {t.ident: float(t.yaw) for t in tracks}
         for ident, (x, y) in list(self._last_seen.items()):
             if (ident in self._taken or ident in self._gone or ident in self.left or ident in self.rejected
-                    or ident not in self._real):
+                    or ident not in self._real or ident in self._same):
                 continue
             if (ident in seen and seen[ident][0] > end + 0.01) or (ident not in seen and x > end - 0.03):
-                self.left_xy[ident] = seen.get(ident, (x, y))
+                at = seen.get(ident, (x, y))
+                if self._on_a_stem_gone(at):
+                    self._same.add(ident)  # another petiole of a cutting counted already (a leaf pair up its stem)
+                    continue
+                self.left_xy[ident] = at
+                self._left_yaw[ident] = yaws.get(ident, self._yaw_seen.get(ident, math.nan))
+                for other in self._up_its_stem(ident):  # counted before it, yet of the same cutting: not another
+                    self.rejected.pop(other, None)
+                    self.left.pop(other, None)
+                    self.left_xy.pop(other, None)
+                    self._same.add(other)
                 # A faint track is as often a leaf taken for a petiole as a cutting: it is no target, but it is not
                 # counted as a cutting graded out.
-                if self.grader.verdict.get(ident, "faint") != "faint":
-                    self.rejected[ident] = self.grader.verdict[ident]
-                    log.info("cutting (track %d) rejected into the bin: %s", ident, self.rejected[ident])
+                verdict = self.grader.final(ident)
+                if verdict is not None and verdict != "faint":
+                    self.rejected[ident] = verdict
+                    log.info("cutting (track %d) rejected into the bin: %s", ident, verdict)
+                    if ident not in self._announced:
+                        self._announced.add(ident)
+                        self.sink.cutting(self._now, {"track": ident, "outcome": "rejected", "reason": verdict})
                     continue
-                why = self.grader.verdict.get(ident) or self.targets.refused.get(ident, "not reached in time")
+                why = verdict or self.targets.refused.get(ident, "not reached in time")
                 self.left[ident] = why
                 log.info("cutting (track %d) left the pick zone unstuck: %s", ident, why)
         self._last_seen = seen
+        self._yaw_seen = yaws
+
+    def _up_its_stem(self, ident: int) -> list[int]:
+        """The tracks counted as they left that lie up the stem of track `ident`."""
+        yaw, q = self._left_yaw.get(ident, math.nan), np.array(self.left_xy[ident])
+        if not math.isfinite(yaw):
+            return []
+        d = np.array([math.cos(yaw), math.sin(yaw)])
+        out = []
+        for other, p in self.left_xy.items():
+            r = np.array(p) - q
+            across = abs(float(r[0] * d[1] - r[1] * d[0]))
+            if other != ident and -SAME_STEM_LENGTH <= float(r @ d) < 0.0 and across <= 0.006:
+                out.append(other)
+        return out
+
+    def _on_a_stem_gone(self, xy: tuple[float, float]) -> bool:
+        """xy lies up the stem of a cutting that left the zone already (within same_stem_length of its petiole)."""
+        p = np.array(xy)
+        for ident, q in self.left_xy.items():
+            yaw = self._left_yaw.get(ident, math.nan)
+            if not math.isfinite(yaw):
+                continue
+            d = np.array([math.cos(yaw), math.sin(yaw)])  # towards the cut end
+            r = p - np.array(q)
+            if -SAME_STEM_LENGTH <= float(r @ d) <= 0.0 and abs(float(r[0] * d[1] - r[1] * d[0])) <= 0.006:
+                return True
+        return False
 
     def grade(self, tracks: list[TrackState]) -> None:
         """Each frame's tracks judged (a replay judges the same frames the same way)."""

@@ -3,7 +3,9 @@ reject bin) and the report says why.
 
 Each criterion is judged from what the tracks hold over their frames, only once they hold enough to judge it:
 a cutting that is merely uncertain is not rejected while frames can still make it certain. A verdict is the
-track's for good (`Grader.verdict`), so a cutting judged tangled stays rejected when its partner is taken.
+track's for good (`Grader.verdict`), so a cutting judged tangled stays rejected when its partner is taken; a
+missing cut end and a faint petiole (WAITING) only hold the track back until frames show otherwise, and are its
+verdict only as it leaves the pick zone.
 
 The criteria ([grading] in cell.toml; each one off where its key says so):
 - length: the petiole → cut end length outside `length_range`. Below 32 mm the petiole (and the lowest leaves
@@ -12,8 +14,9 @@ The criteria ([grading] in cell.toml; each one off where its key says so):
   this range (40 ± 3 mm); a grower tunes it to the variety from a replay's lengths.
 - no cut end: a track seen `judge_frames` times with no stem end paired with its petiole in any of them (a
   cutting broken off short, a cut end under another cutting).
-- crossed: another cutting's stem lies within `touch` of this one's between its cut end and just past its
-  petiole (the jaws' reach): which stem the jaws would hold is ambiguous.
+- crossed: another cutting's stem lies within `touch` of this one's where the jaws hold it (the petiole ± half
+  the jaws' length): which stem they would hold is ambiguous; or it crosses this one's stem between petiole
+  and cut end, lying on it. A tip lying beside another's cut end, as cuttings laid in a row do, is neither.
 - bent: along the straight line from the petiole to the cut end less than `min_straight` of the profile is stem
   (app.perception.refine.straightness): a stem kinked or broken between them, so the cut end would not go
   where the length says.
@@ -32,6 +35,9 @@ from app.config import CellConfig, ConfigError
 from app.perception.tracker import TrackState
 
 REASONS = ("too short", "too long", "no cut end", "crossed", "bent", "faint")
+# Reasons a later frame may take back (a cut end seen at last, a petiole seen clearly): a track is no target while
+# they hold, and rejected for them only as it leaves the pick zone.
+WAITING = ("no cut end", "faint")
 
 
 @dataclass(frozen=True)
@@ -39,9 +45,9 @@ class GradingConfig:
     enabled: bool = True
     length_range: tuple[float, float] | None = (0.032, 0.048)  # m, petiole → cut end; None: not judged
     require_cut_end: bool = True
-    touch: float | None = 0.008  # m between stem axes (6.4 mm stems, 1.6 mm to spare); None: not judged
+    touch: float | None = 0.008  # m between stem axes at the jaws (6.4 mm stems, 1.6 mm to spare); None: not judged
     min_straight: float | None = 0.85  # share of the petiole → cut end line that is stem; None: not judged
-    min_confidence: float | None = 0.4  # the petiole's mean detection confidence; None: not judged
+    min_confidence: float | None = 0.3  # the petiole's mean detection confidence; None: not judged
     judge_frames: int = 6  # frames of a track before it is judged on what they did not show (no cut end, bent)
     # m of stem above the petiole another cutting is taken to have where it crosses this one: the paper's cuttings
     # are 16 cm in all with the petiole about 4 cm from the cut end, and the last 2 cm, the tip, are leaves
@@ -106,6 +112,7 @@ class Grader:
     def __init__(self, cfg: GradingConfig) -> None:
         self.cfg = cfg
         self.verdict: dict[int, str] = {}  # per track, why it was rejected: for good
+        self.pending: dict[int, str] = {}  # per track, what its frames show so far that more frames may change
 
     def judge(self, t: TrackState, tracks: list[TrackState]) -> str | None:
         """Why track t is out of spec, or None: in spec, or not yet known to be out of it."""
@@ -130,15 +137,24 @@ class Grader:
         elif c.length_range is not None and math.isfinite(t.stem_length) and t.stem_length_sigma <= LENGTH_SIGMA:
             lo, hi = c.length_range
             why = "too short" if t.stem_length < lo else "too long" if t.stem_length > hi else None
-        if why is not None:
-            self.verdict[t.ident] = why
+        if why in WAITING:  # frames may yet show it: no target for now, judged for good only as it leaves
+            self.pending[t.ident] = why
+        else:
+            self.pending.pop(t.ident, None)
+            if why is not None:
+                self.verdict[t.ident] = why
         return why
+
+    def final(self, ident: int) -> str | None:
+        """The verdict on a track leaving the pick zone: its own, or what its frames had shown by then."""
+        return self.verdict.get(ident) or self.pending.get(ident)
 
     def _crossed(self, t: TrackState, tracks: list[TrackState]) -> bool:
         c = self.cfg
         d = np.array([math.cos(t.yaw), math.sin(t.yaw)])  # petiole → cut end
         length = t.stem_length if math.isfinite(t.stem_length) else 0.04
-        a0, a1 = t.xy - c.reach * d, t.xy + length * d
+        a1 = t.xy + length * d
+        j0, j1 = t.xy - c.reach * d, t.xy + c.reach * d  # where the jaws hold
         for u in tracks:
             if u.ident == t.ident:
                 continue
@@ -161,11 +177,12 @@ class Grader:
                 b0, b1 = u.xy - c.stem_above * e, u.xy + ul * e
             else:
                 b0 = b1 = u.xy  # its stem's direction unknown: its petiole alone
-            if _segment_distance(a0, a1, b0, b1) <= c.touch:
+            if _segment_distance(j0, j1, b0, b1) <= c.touch or _segment_distance(t.xy, a1, b0, b1) <= CROSSING:
                 return True
         return False
 
 
+CROSSING = 0.001  # m: stem axes this near cross (one lies on the other)
 SAME_STEM = 0.004  # m across this one's axis: a petiole there is on its stem
 SAME_YAW = math.radians(20)
 SAME_END = 0.005  # m: two petioles paired with cut ends this near share the stem

@@ -32,7 +32,7 @@ class LocalizerConfig:
     plane_sigma: float = 0.0007  # m, along the ray: belt plane calibration and stem size spread
     depth_sigma_at_06: float = 0.001  # m at 0.6 m, growing with the square of the range
     agree_sigmas: float = 4.0
-    pair_distance: tuple[float, float] = (0.018, 0.072)  # petiole ↔ stem end, m (grading judges the length)
+    pair_distance: tuple[float, float] = (0.02, 0.07)  # petiole ↔ stem end, m
     edge_margin: float = 2.0  # px: boxes reaching nearer the image edge are cut by it
     refine: refine.RefineConfig = refine.RefineConfig()  # the cut end at full resolution
 

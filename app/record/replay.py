@@ -351,7 +351,7 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
               for c in ctx.cuttings if c.get("outcome") not in ("planted", "rejected")]
     recorded_verdicts = {int(c["track"]): str(c.get("reason", "")) for c in ctx.cuttings
                          if c.get("outcome") == "rejected"}
-    replayed_verdicts = dict(cycle.grader.verdict)
+    replayed_verdicts = dict(cycle.grader.verdict)  # (the ones for good: waiting ones are settled as tracks leave)
 
     def q(v: list[float], p: float) -> float | None:
         return float(np.percentile(v, p)) if v else None

@@ -64,7 +64,8 @@ class WorldConfig:
 UNFIT = ("short", "long", "broken", "crossed")
 # m: two stems' axes nearer than their half widths and this are touching (the twin's truth of "crossed")
 TOUCH_MARGIN = 0.0015
-REACH = 0.008  # m past the petiole the jaws hold: a stem touching there is in the jaws' way too
+REACH = 0.008  # m each side of the petiole the jaws hold: a stem touching there is in the jaws' way
+CROSSING = 0.001  # m: stem axes this near cross, one lying on the other
 
 
 @dataclass
@@ -185,11 +186,15 @@ class World:
         return Placed(c, float(x), float(y), heading, a.lift + a.cutting.stem_minor * 0.6, ident)
 
     def _touching(self, new: Placed) -> None:
-        """The truth of crossed stems: a cutting another's stem touches between its cut end and just past its
-        petiole (where the jaws would hold), whether laid so or by chance."""
-        def lower(p: Placed) -> tuple[np.ndarray, np.ndarray]:
+        """The truth of crossed stems: a cutting another's stem touches where the jaws hold it (the petiole ± REACH)
+        or crosses between its petiole and cut end, whether laid so or by chance."""
+        def jaws(p: Placed) -> tuple[np.ndarray, np.ndarray]:
             end, pet = p.stem_end(0.0)[:2], p.petiole(0.0)[:2]
-            return end, pet + REACH * (pet - end) / max(float(np.linalg.norm(pet - end)), 1e-9)
+            up = (pet - end) / max(float(np.linalg.norm(pet - end)), 1e-9)
+            return pet - REACH * up, pet + REACH * up
+
+        def lower(p: Placed) -> tuple[np.ndarray, np.ndarray]:
+            return p.stem_end(0.0)[:2], p.petiole(0.0)[:2]
 
         def whole(p: Placed) -> tuple[np.ndarray, np.ndarray]:
             tip = p.to_world(np.array([p.cutting.length, 0.0, 0.0]), 0.0)[0, :2]
@@ -198,7 +203,8 @@ class World:
         for old in self.on_belt:
             near = 0.5 * (old.cutting.stem_major + new.cutting.stem_major) + TOUCH_MARGIN
             for a, b in ((new, old), (old, new)):
-                if a.ident not in self.unfit and _segments(*lower(a), *whole(b)) <= near:
+                if a.ident not in self.unfit and (_segments(*jaws(a), *whole(b)) <= near
+                                                  or _segments(*lower(a), *whole(b)) <= CROSSING):
                     self.unfit[a.ident] = "crossed"
 
     def grasp(self, tool: np.ndarray) -> Held | None:
