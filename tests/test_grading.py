@@ -100,6 +100,22 @@ def test_a_crossed_pair_is_rejected_both_and_a_neighbour_beside_it_is_not(cfg, s
     assert _verdicts(cfg, seen, [a, b, c], detect) == {0: "crossed", 1: "crossed", 2: None}
 
 
+def test_in_a_row_a_cutting_on_the_next_ones_leaves_is_crossed_and_the_next_is_not(cfg, seen):
+    """As the ordered feeder may lay them: a row along the belt, tips upstream, petioles 9 cm apart, so a lies on
+    b's leaves (b has about 12 cm of stem and leaves above its petiole); b's petiole is clear of a. What the
+    detector saw, set: both petioles and both cut ends (the real detector barely sees a petiole lying on leaves,
+    and the cell then refuses it unconfirmed)."""
+    rng = np.random.default_rng(4)
+    a = _lay(cuttings.sample(rng), 0.02, 0.31, math.pi, 0)
+    b = _lay(cuttings.sample(rng), 0.02 + 0.09, 0.31, math.pi, 1)
+
+    def detect(frame, truths):
+        return [Det(PETIOLE, 0.9, tr.petiole_px) for tr in truths] + [
+            Det(STEM_END, 0.9, tr.stem_end_px) for tr in truths]
+
+    assert _verdicts(cfg, seen, [b, a], detect) == {0: "crossed", 1: None}
+
+
 def test_a_faint_petiole_and_a_cut_end_never_seen_are_rejected(cfg, seen):
     """What the detector saw, set: one cutting seen only faintly, one whose cut end was never found."""
     rng = np.random.default_rng(3)

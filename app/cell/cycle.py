@@ -28,7 +28,7 @@ from typing import Protocol
 
 import numpy as np
 
-from app.cell.grading import Grader, GradingConfig
+from app.cell.grading import SAME_END, Grader, GradingConfig
 from app.cell.motion import Motion
 from app.cell.targets import Choice, Targets
 from app.cell.transfer import Ranked, Transfers
@@ -49,6 +49,7 @@ from app.record.sink import NullSink, Sink
 log = logging.getLogger("cell")
 
 SAME_STEM_LENGTH = 0.09  # m up the stem from a petiole where another petiole is of the same cutting (the tracker's)
+
 
 class CellState(Named):
     IDLE = "idle"
@@ -209,8 +210,8 @@ class Cycle:
         self.left: dict[int, str] = {}
         self.rejected: dict[int, str] = {}
         self.left_xy: dict[int, tuple[float, float]] = {}
-        self._left_yaw: dict[int, float] = {}
-        self._yaw_seen: dict[int, float] = {}
+        self._left_axis: dict[int, tuple[float, float]] = {}  # (yaw, petiole → cut end length) as each left
+        self._axis_seen: dict[int, tuple[float, float]] = {}
         self._same: set[int] = set()  # tracks on the stem of a cutting counted as it left
         self._announced: set[int] = set()  # verdicts recorded
         self._last_seen: dict[int, float] = {}
@@ -402,18 +403,19 @@ class Cycle:
         self._real.update(t.ident for t in tracks if t.confirmed)
         self._announce(tracks)
         seen = {t.ident: (float(t.xy[0]), float(t.xy[1])) for t in tracks}
-        yaws = {t.ident: float(t.yaw) for t in tracks}
+        axes = {t.ident: (float(t.yaw), float(t.stem_length)) for t in tracks}
         for ident, (x, y) in list(self._last_seen.items()):
             if (ident in self._taken or ident in self._gone or ident in self.left or ident in self.rejected
                     or ident not in self._real or ident in self._same):
                 continue
             if (ident in seen and seen[ident][0] > end + 0.01) or (ident not in seen and x > end - 0.03):
                 at = seen.get(ident, (x, y))
-                if self._on_a_stem_gone(at):
+                axis = axes.get(ident, self._axis_seen.get(ident, (math.nan, math.nan)))
+                if any(_up_the_stem(at, axis, q, self._left_axis[o]) for o, q in self.left_xy.items()):
                     self._same.add(ident)  # another petiole of a cutting counted already (a leaf pair up its stem)
                     continue
                 self.left_xy[ident] = at
-                self._left_yaw[ident] = yaws.get(ident, self._yaw_seen.get(ident, math.nan))
+                self._left_axis[ident] = axis
                 for other in self._up_its_stem(ident):  # counted before it, yet of the same cutting: not another
                     self.rejected.pop(other, None)
                     self.left.pop(other, None)
@@ -433,34 +435,12 @@ class Cycle:
                 self.left[ident] = why
                 log.info("cutting (track %d) left the pick zone unstuck: %s", ident, why)
         self._last_seen = seen
-        self._yaw_seen = yaws
+        self._axis_seen = axes
 
     def _up_its_stem(self, ident: int) -> list[int]:
         """The tracks counted as they left that lie up the stem of track `ident`."""
-        yaw, q = self._left_yaw.get(ident, math.nan), np.array(self.left_xy[ident])
-        if not math.isfinite(yaw):
-            return []
-        d = np.array([math.cos(yaw), math.sin(yaw)])
-        out = []
-        for other, p in self.left_xy.items():
-            r = np.array(p) - q
-            across = abs(float(r[0] * d[1] - r[1] * d[0]))
-            if other != ident and -SAME_STEM_LENGTH <= float(r @ d) < 0.0 and across <= 0.006:
-                out.append(other)
-        return out
-
-    def _on_a_stem_gone(self, xy: tuple[float, float]) -> bool:
-        """xy lies up the stem of a cutting that left the zone already (within same_stem_length of its petiole)."""
-        p = np.array(xy)
-        for ident, q in self.left_xy.items():
-            yaw = self._left_yaw.get(ident, math.nan)
-            if not math.isfinite(yaw):
-                continue
-            d = np.array([math.cos(yaw), math.sin(yaw)])  # towards the cut end
-            r = p - np.array(q)
-            if -SAME_STEM_LENGTH <= float(r @ d) <= 0.0 and abs(float(r[0] * d[1] - r[1] * d[0])) <= 0.006:
-                return True
-        return False
+        q, axis = self.left_xy[ident], self._left_axis[ident]
+        return [o for o, p in self.left_xy.items() if o != ident and _up_the_stem(p, self._left_axis[o], q, axis)]
 
     def grade(self, tracks: list[TrackState]) -> None:
         """Each frame's tracks judged (a replay judges the same frames the same way)."""
@@ -626,3 +606,22 @@ class Cycle:
         self._cur, self._cur_cell = None, None
 
 
+def _up_the_stem(p: tuple[float, float], p_axis: tuple[float, float], q: tuple[float, float],
+                 q_axis: tuple[float, float]) -> bool:
+    """A petiole at p lies up the stem of the one at q (within SAME_STEM_LENGTH towards its tip, on its axis): of
+    the same cutting, unless a cut end of its own, not q's, was seen (the next cutting of a row, lying on q's
+    leaves). Axes: (yaw petiole → cut end, length to the cut end), NaN where unknown."""
+    yaw, length = q_axis
+    if not math.isfinite(yaw):
+        return False
+    d = np.array([math.cos(yaw), math.sin(yaw)])
+    r = np.array(p) - np.array(q)
+    if not (-SAME_STEM_LENGTH <= float(r @ d) <= 0.0 and abs(float(r[0] * d[1] - r[1] * d[0])) <= 0.006):
+        return False
+    p_yaw, p_length = p_axis
+    if math.isfinite(p_yaw) and math.isfinite(p_length):
+        if not math.isfinite(length):
+            return False
+        p_end = np.array(p) + p_length * np.array([math.cos(p_yaw), math.sin(p_yaw)])
+        return float(np.linalg.norm(p_end - (np.array(q) + length * d))) <= SAME_END
+    return True

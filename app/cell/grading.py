@@ -49,9 +49,9 @@ class GradingConfig:
     min_straight: float | None = 0.85  # share of the petiole → cut end line that is stem; None: not judged
     min_confidence: float | None = 0.3  # the petiole's mean detection confidence; None: not judged
     judge_frames: int = 6  # frames of a track before it is judged on what they did not show (no cut end, bent)
-    # m of stem above the petiole another cutting is taken to have where it crosses this one: the paper's cuttings
-    # are 16 cm in all with the petiole about 4 cm from the cut end, and the last 2 cm, the tip, are leaves
-    stem_above: float = 0.10
+    # m of stem and leaves above the petiole another cutting is taken to have where it crosses this one: the
+    # paper's cuttings are 16 cm in all with the petiole about 4 cm from the cut end
+    stem_above: float = 0.12
     reach: float = 0.008  # m past the petiole the jaws hold (half their length)
 
     @classmethod
@@ -168,7 +168,10 @@ class Grader:
             if math.isfinite(u.yaw) and math.isfinite(u.stem_length) and np.linalg.norm(
                     u.xy + u.stem_length * np.array([math.cos(u.yaw), math.sin(u.yaw)]) - a1) <= SAME_END:
                 continue
-            if abs(float(r[0] * d[1] - r[1] * d[0])) <= SAME_STEM and (
+            # ... or a node up this one's stem with no cut end of its own. One beyond this one's cut end, or with a
+            # cut end of its own (not this one's), is another cutting: the next in a row, its leaves over this petiole.
+            if float(r @ d) < 0.0 and not math.isfinite(u.stem_length) and abs(
+                    float(r[0] * d[1] - r[1] * d[0])) <= SAME_STEM and (
                     not math.isfinite(u.yaw) or abs(math.remainder(u.yaw - t.yaw, math.tau)) <= SAME_YAW):
                 continue
             if math.isfinite(u.yaw):

@@ -106,7 +106,8 @@ class TwinRun:
         self._map_due()
 
     def _map_due(self) -> None:
-        if self.world is not None and len(self.cycle.left_xy) > len(self._mapped):
+        # Not by count: a track counted as it left is taken back where a later one proves it of the same cutting.
+        if self.world is not None and not self._mapped.issuperset(self.cycle.left_xy):
             self._map_left()
 
     def _map_left(self) -> None:
@@ -151,7 +152,7 @@ class TwinRun:
         rep["belt_stops"] = self.cycle.belt_stops
         if self.world is not None:
             planted = {r["ident"] for r in self.plant.results}
-            rep["grading"] = grading_figures(self.world.unfit, planted, self.fates)
+            rep["grading"] = grading_figures(self.world.unfit, planted, self.world.fell, self.fates)
         rep["composition"] = "threaded" if self.threaded else "lockstep"
         if self.threaded:
             rep["frames_kept"] = self.plant.source.kept()  # of the camera's, by the perception thread
@@ -166,13 +167,16 @@ KIND_OF = {"too short": "short", "too long": "long", "bent": "broken", "no cut e
            "faint": "faint"}
 
 
-def grading_figures(unfit: dict[int, str], planted: set[int], fates: dict[int, tuple[str, str]]) -> dict:
-    """Grading against the twin's truth, over the cuttings whose fate is known (stuck, or ridden off with what the
-    cell said of them): precision (of those rejected, the share unfit) and recall (of those unfit, the share
-    rejected), overall and per kind of unfit (a rejection counts for a kind where its reason names that kind)."""
-    known = planted | set(fates)
+def grading_figures(unfit: dict[int, str], planted: set[int], fell: set[int],
+                    fates: dict[int, tuple[str, str]]) -> dict:
+    """Grading against the twin's truth, over the cuttings whose trip ended (stuck, or ridden off the belt):
+    precision (of those rejected, the share unfit) and recall (of those unfit, the share rejected), overall and per
+    kind of unfit (a rejection counts for a kind where its reason names that kind). An unfit cutting that rode off
+    with nothing said of it counts against recall; `unaccounted` counts the cuttings that did (no track of the cell
+    left the zone at their place)."""
+    known = planted | fell
     bad = {i for i in known if i in unfit}
-    rejected = {i: KIND_OF.get(why, why) for i, (what, why) in fates.items() if what == "rejected"}
+    rejected = {i: KIND_OF.get(why, why) for i, (what, why) in fates.items() if what == "rejected" and i in known}
 
     def share(num: int, den: int) -> float | None:
         return num / den if den else None
@@ -180,7 +184,8 @@ def grading_figures(unfit: dict[int, str], planted: set[int], fates: dict[int, t
     out = {"judged": len(known), "unfit": len(bad), "rejected": len(rejected),
            "precision": share(sum(i in unfit for i in rejected), len(rejected)),
            "recall": share(sum(i in rejected for i in bad), len(bad)),
-           "unfit_stuck": sorted(unfit[i] for i in bad & planted), "by_kind": {}}
+           "unfit_stuck": sorted(unfit[i] for i in bad & planted),
+           "unaccounted": sorted(unfit.get(i, "fit") for i in fell - set(fates)), "by_kind": {}}
     for kind in sorted(set(unfit[i] for i in bad) | set(rejected.values())):
         said = [i for i, k in rejected.items() if k == kind]
         are = [i for i in bad if unfit[i] == kind]

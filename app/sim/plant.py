@@ -285,7 +285,7 @@ class TwinPlant:
         """Cuttings that left the belt unstuck by time now."""
         with self.lock:
             self.world.advance(now)
-            return self.world.fell_off
+            return len(self.world.fell)
 
     def close(self) -> None:
         self.source.close()

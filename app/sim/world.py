@@ -84,7 +84,7 @@ class World:
     t: float = 0.0
     on_belt: list[Placed] = field(default_factory=list)
     fed: int = 0
-    fell_off: int = 0
+    fell: set[int] = field(default_factory=set)  # idents of the cuttings that left the belt unstuck
     belt: BeltTimeline | None = None  # the belt as it moves (its valve's commands, its ramp); stopped at first
     belt_pos: float = 0.0  # m the belt has moved
     _next_lay_pos: float = 0.0
@@ -131,7 +131,7 @@ class World:
         been taken."""
         if self.wc.belt_speed <= 0:
             if self.on_belt and t - self._laid_at >= self.wc.abandon_s:
-                self.fell_off += len(self.on_belt)
+                self.fell.update(p.ident for p in self.on_belt)
                 self.on_belt = []
             if self.on_belt or not self._feed_left:
                 self._empty_since = None
@@ -151,7 +151,7 @@ class World:
             self._next_lay_pos += self._gap()
         self.t = max(self.t, t)
         keep = [p for p in self.on_belt if p.petiole(0.0)[0] < self.wc.end_x]
-        self.fell_off += len(self.on_belt) - len(keep)
+        self.fell.update(p.ident for p in self.on_belt if p.petiole(0.0)[0] >= self.wc.end_x)
         self.on_belt = keep
 
     def _lay(self, when: float, in_zone: bool = False, behind: float = 0.0) -> None:
