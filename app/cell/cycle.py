@@ -28,7 +28,7 @@ from typing import Protocol
 
 import numpy as np
 
-from app.cell.grading import SAME_END, Grader, GradingConfig
+from app.cell.grading import Grader, GradingConfig
 from app.cell.motion import Motion
 from app.cell.targets import Choice, Targets
 from app.cell.transfer import Ranked, Transfers
@@ -49,6 +49,9 @@ from app.record.sink import NullSink, Sink
 log = logging.getLogger("cell")
 
 SAME_STEM_LENGTH = 0.09  # m up the stem from a petiole where another petiole is of the same cutting (the tracker's)
+# m between the cut ends paired with two petioles on one axis beyond which they are of two cuttings (two tracks of one
+# petiole differ by a few mm where one was paired with a root or a leaf's edge)
+OTHER_END = 0.03
 
 
 class CellState(Named):
@@ -609,8 +612,9 @@ class Cycle:
 def _up_the_stem(p: tuple[float, float], p_axis: tuple[float, float], q: tuple[float, float],
                  q_axis: tuple[float, float]) -> bool:
     """A petiole at p lies up the stem of the one at q (within SAME_STEM_LENGTH towards its tip, on its axis): of
-    the same cutting, unless a cut end of its own, not q's, was seen (the next cutting of a row, lying on q's
-    leaves). Axes: (yaw petiole → cut end, length to the cut end), NaN where unknown."""
+    the same cutting, unless a cut end of its own was seen OTHER_END or more from q's (the next cutting of a
+    row, lying on q's leaves: its cut end a gap, 8 cm or more, from q's). Axes: (yaw petiole → cut end, length
+    to the cut end), NaN where unknown."""
     yaw, length = q_axis
     if not math.isfinite(yaw):
         return False
@@ -623,5 +627,5 @@ def _up_the_stem(p: tuple[float, float], p_axis: tuple[float, float], q: tuple[f
         if not math.isfinite(length):
             return False
         p_end = np.array(p) + p_length * np.array([math.cos(p_yaw), math.sin(p_yaw)])
-        return float(np.linalg.norm(p_end - (np.array(q) + length * d))) <= SAME_END
+        return float(np.linalg.norm(p_end - (np.array(q) + length * d))) <= OTHER_END
     return True
