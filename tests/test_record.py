@@ -15,6 +15,7 @@ from mcap.writer import Writer as McapWriter
 from mcap_protobuf.decoder import DecoderFactory
 
 from app import calibration, cli, config
+from app.cell.grading import REASONS
 from app.perception.detector import Detection
 from app.perception.frame import Frame
 from app.record import reader, replay, topics
@@ -109,7 +110,13 @@ def test_a_sim_recording_opens_with_foxglove_schemas_and_valid_crcs(sim_recordin
         assert sum(1 for _ in StreamReader(f, validate_crcs=True).records) > 0
     d = reader.info(path)
     assert d["closed_cleanly"]
-    assert d["topics"][topics.CUTTING]["count"] == 1 and d["topics"][topics.TARGET]["count"] >= 1
+    assert d["topics"][topics.TARGET]["count"] >= 1
+    # The cutting stuck, and any other that grading turned away as the belt brought it (two laid over each other
+    # upstream, say), each with its reason.
+    cuttings = [json.loads(m[3]) for m in _file_messages(path) if m[0] == topics.CUTTING]
+    assert [c["outcome"] for c in cuttings].count("planted") == 1
+    assert all(c["reason"] in REASONS for c in cuttings if c["outcome"] == "rejected")
+    assert {c["outcome"] for c in cuttings} <= {"planted", "rejected"}
     assert {"cell.toml", "camera.yaml", "handeye.yaml"} <= set(d["attachments"])
     assert d["metadata"]["detector"]["sha256"] == sha256(cli.DEFAULT_WEIGHTS)
     # Every frame the cell saw is in the file or counted as dropped (lockstep outruns a writer on a busy machine).
