@@ -65,6 +65,22 @@ fi
 install -d -m 0750 -o "$USER_NAME" -g "$USER_NAME" "$DATA" "$DATA/recordings"
 
 install -m 0644 "$PREFIX/systemd/cuttage.service" "$PREFIX/systemd/cuttage-can0.service" /etc/systemd/system/
+# The operator's panel: systemd listens where [panel] says and hands the socket to the service (cuttage.socket),
+# so the service itself never opens an IP socket. No panel, no socket unit (one we did not write stays).
+SOCKET_UNIT=/etc/systemd/system/cuttage.socket
+(cd "$PREFIX" && .venv/bin/python -m app --config "$ETC/cell.toml" panel socket-unit) > "$SOCKET_UNIT.new"
+if [ -s "$SOCKET_UNIT.new" ]; then
+    chmod 0644 "$SOCKET_UNIT.new"; mv "$SOCKET_UNIT.new" "$SOCKET_UNIT"
+    PANEL=yes
+else
+    rm -f "$SOCKET_UNIT.new"
+    if [ -f "$SOCKET_UNIT" ] && head -n 1 "$SOCKET_UNIT" | grep -q '^# Written by systemd/install.sh'; then
+        systemctl disable --now cuttage.socket 2>/dev/null || true
+        rm -f "$SOCKET_UNIT"; say "panel disabled: $SOCKET_UNIT removed"
+    fi
+    PANEL=no
+fi
 systemctl daemon-reload
 systemctl enable cuttage.service
+[ "$PANEL" = yes ] && systemctl enable cuttage.socket && say "panel: $(grep '^ListenStream=' "$SOCKET_UNIT")"
 say "installed; start with: systemctl start cuttage (operators: usermod -aG $USER_NAME NAME for ctl)"

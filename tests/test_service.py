@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from app import config
 from app.cell.traybook import PLANTED, RESERVED, TrayBook
 from app.cli import main
 from app.service import ctlsocket
@@ -69,7 +70,7 @@ class Serve:
         self._out = open(self.log, "w")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "app", "serve", "--sim", "--socket", str(self.socket), "--data-dir",
-             str(self.data), "--recording-dir", str(workdir / "rec"), "--cuttings", "3", *extra],
+             str(self.data), "--recording-dir", str(workdir / "rec"), "--cuttings", "3", "--panel-port", "0", *extra],
             cwd=ROOT, env=env, stdout=self._out, stderr=subprocess.STDOUT)
         self.notify = notify
 
@@ -299,6 +300,14 @@ def test_the_units_verify(tmp_path):
     assert "/opt/cuttage/.venv/bin/python " in unit
     (tmp_path / "cuttage.service").write_text(unit.replace("/opt/cuttage/.venv/bin/python", sys.executable))
     shutil.copy(ROOT / "systemd" / "cuttage-can0.service", tmp_path)
+    # The panel's socket as install.sh writes it from the shipped configuration: systemd listens for the service.
+    from app.panel import settings as panel_settings
+
+    socket_unit = panel_settings.socket_unit(panel_settings.from_config(config.load()))
+    (tmp_path / "cuttage.socket").write_text(socket_unit)
     r = subprocess.run(["systemd-analyze", "verify", str(tmp_path / "cuttage.service"),
-                        str(tmp_path / "cuttage-can0.service")], capture_output=True, text=True, timeout=60)
+                        str(tmp_path / "cuttage-can0.service"), str(tmp_path / "cuttage.socket")],
+                       capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stderr == "", r.stderr
+    # The service itself never creates an IP socket, panel or not: its unit keeps the families closed.
+    assert "RestrictAddressFamilies=AF_UNIX AF_CAN\nIPAddressDeny=any\n" in unit

@@ -181,6 +181,7 @@ class CuttingRecord:
     grasp_tool_xyz: list[float] = field(default_factory=list)
     insert_tool_xyz: list[float] = field(default_factory=list)
     stem_length: float = math.nan
+    stem_length_sigma: float = math.nan  # its 1-σ as measured when chosen (m)
     outcome: str = ""
     plan_s: list[float] = field(default_factory=list)
     inclination: float = math.nan  # rad, as planned for the cell
@@ -509,7 +510,8 @@ class Cycle:
             return
         self._taken.add(t.ident)
         self._cur = CuttingRecord(track=t.ident, cell=cell, t_start=now, target_xyz=nxt.xyz.tolist(),
-                                  stem_length=nxt.stem_length, plan_s=[nxt.plan_s])
+                                  stem_length=nxt.stem_length, stem_length_sigma=float(t.stem_length_sigma),
+                                  plan_s=[nxt.plan_s])
         self._cur_cell = cell
         self._cur_lb_from = q_from
         self._go(nxt.traj, now)

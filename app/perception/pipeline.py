@@ -58,6 +58,8 @@ class Pipeline:
     def __init__(self, detector, localizer: Localizer, sink: Sink | None = None) -> None:
         self.detector, self.localizer = detector, localizer
         self.sink = sink or NullSink()
+        # Where set, handed each frame and its result (the panel's live view: it stores a reference, no more).
+        self.tap = None
 
     def process(self, frame: Frame) -> Perceived:
         t0 = time.perf_counter()
@@ -67,7 +69,10 @@ class Pipeline:
         t2 = time.perf_counter()
         self.sink.detections(frame.stamp, frame.seq, dets)
         self.sink.observations(frame.stamp, obs)
-        return Perceived(frame.stamp, frame.seq, dets, obs, t1 - t0, t2 - t0)
+        got = Perceived(frame.stamp, frame.seq, dets, obs, t1 - t0, t2 - t0)
+        if self.tap is not None:
+            self.tap(frame, got)
+        return got
 
 
 class PerceptionThread:

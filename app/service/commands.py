@@ -49,7 +49,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--disordered", action="store_true", help="sim: cuttings at any yaw, touching")
     s.add_argument("--threaded", action="store_true",
                    help="sim: the twin in real time under the service's threads (default: lockstep, paced)")
+    s.add_argument("--panel-port", type=int, help="the operator's panel on this port (0: any free one; "
+                                                   "default: panel.port)")
+    s.add_argument("--no-panel", action="store_true", help="no operator's panel, whatever panel.enabled says")
     s.set_defaults(func=cmd_serve)
+
+    s = sub.add_parser("panel", help="the operator's panel: its password hash, its systemd drop-in")
+    ps = s.add_subparsers(dest="panel_cmd", required=True, parser_class=type(s))
+    ps.add_parser("hash-password", help="read a password (twice) and print the line for panel.password_hash")
+    ps.add_parser("socket-unit", help="print systemd's cuttage.socket for the panel (empty with it disabled)")
+    s.set_defaults(func=cmd_panel)
 
     from app.service.ctlsocket import COMMANDS
 
@@ -78,6 +87,33 @@ def cmd_config(args: argparse.Namespace) -> int:
         print(configcheck.check(args.file))
     except (ConfigError, CalibrationError) as e:
         raise UsageError(str(e)) from None
+    return 0
+
+
+def cmd_panel(args: argparse.Namespace) -> int:
+    from app.config import ConfigError
+    from app.panel import auth
+    from app.panel import settings as panel_settings
+    from app.usage import UsageError, load_config
+
+    if args.panel_cmd == "hash-password":
+        import getpass
+
+        if sys.stdin.isatty():
+            pw = getpass.getpass("panel password: ")
+            if getpass.getpass("again: ") != pw:
+                raise UsageError("app panel hash-password: the two passwords differ; nothing printed")
+        else:
+            pw = sys.stdin.readline().rstrip("\n")
+        if len(pw) < 8:
+            raise UsageError("app panel hash-password: a password of at least 8 characters, please")
+        print(f'password_hash = "{auth.hash_password(pw)}"')
+        return 0
+    try:
+        ps = panel_settings.from_config(load_config(args.config))
+    except ConfigError as e:
+        raise UsageError(str(e)) from None
+    sys.stdout.write(panel_settings.socket_unit(ps))
     return 0
 
 
@@ -130,6 +166,8 @@ def _status_text(s: dict) -> str:
         f"control   {ctl['mode']}" + (f", FAULT {ctl['fault']}" if ctl["fault"] else "")
         + "; valves " + ", ".join(f"{k} {'on' if v else 'off'}" for k, v in ctl["valves"].items()),
     ]
+    if s.get("fault_advice"):
+        lines.append(f"to do     {s['fault_advice']}")
     if s.get("real_time") is not None:
         lines.append(f"sim       {100 * s['real_time']:.0f} % of real time")
     if s["age_s"] > 2.0:
@@ -141,6 +179,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from app import calibration
     from app.cell.traybook import TrayBookError
     from app.config import ConfigError
+    from app.panel import settings as panel_settings
+    from app.panel.server import PanelError
     from app.service.ctlsocket import ControlServer, CtlError, SocketPathTaken
     from app.service.hardware import StartError
     from app.service.notify import Notifier
@@ -162,6 +202,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
         raise UsageError("app serve: --stop-timeout must be positive")
     if args.cuttings < 1:
         raise UsageError("app serve: --cuttings must be at least 1")
+    try:
+        ps = panel_settings.from_config(cfg)
+    except ConfigError as e:
+        raise UsageError(str(e)) from None
+    if args.panel_port is not None:
+        if not 0 <= args.panel_port <= 65535:
+            raise UsageError("app serve: --panel-port must be a port, 0 to 65535")
+        ps = replace(ps, port=args.panel_port)
     notifier = Notifier()
     log.info("starting: %s cell, configuration %s", s.mode, cfg.path)
     notifier.status("starting: calibration")
@@ -200,22 +248,29 @@ def cmd_serve(args: argparse.Namespace) -> int:
             sink.close()
             raise
         source = None  # the cell owns it now
+        panel = None
         try:
             service = Service(cell, s, sink, notifier)
             server = ControlServer(s.socket, s.socket_group, service.handle)
             server.start()
             service.socket_alive = server.alive
+            if ps.enabled and not args.no_panel:
+                panel = _panel(cell, service, ps, camera)
         except BaseException as e:
+            if panel is not None:
+                panel.close()
             cell.close()
             sink.close()
             if isinstance(e, SocketPathTaken):
                 raise UsageError(f"app serve: {e}") from None
-            if isinstance(e, CtlError):
+            if isinstance(e, (CtlError, PanelError)):
                 raise StartError(str(e)) from None
             raise
         try:
             return service.run()
         finally:
+            if panel is not None:
+                panel.close()
             server.close()
     except ConfigError as e:
         raise UsageError(str(e)) from None
@@ -230,6 +285,25 @@ def cmd_serve(args: argparse.Namespace) -> int:
     finally:
         if source is not None:
             source.close()
+
+
+def _panel(cell, service, ps, camera):
+    """The operator's panel on the service's status and commands, its live view tapped off the pipeline."""
+    from app.panel.camera import attach
+    from app.panel.server import PanelServer, inherited_socket
+
+    view = attach(cell.cell, camera, ps.camera_fps, lambda: service._snapshot)
+    try:
+        panel = PanelServer(service.handle, ps, view, inherited_socket())
+    except BaseException:
+        view.close()
+        raise
+    try:
+        panel.start()
+    except BaseException:
+        view.close()
+        raise
+    return panel
 
 
 def _compose(cfg, s, source, detector, sink: Sink, camera, args: argparse.Namespace):

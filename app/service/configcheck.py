@@ -12,12 +12,13 @@ from app.cell.cycle import CycleConfig
 from app.cell.grading import GradingConfig
 from app.control import rtcore
 from app.control.settings import ControlSettings
+from app.panel import settings as panel_settings
 from app.record.recorder import RecordingSettings
 from app.service import settings as service_settings
 
 # Sections some part of the cell reads; another one is most likely a typo and is named on stderr.
 KNOWN_SECTIONS = ("arm", "tool", "layout", "insertion", "motion", "grading", "bus", "valves", "control", "service",
-                  "camera", "recording")
+                  "camera", "recording", "panel")
 
 
 def check(path: Path | str) -> str:
@@ -28,6 +29,7 @@ def check(path: Path | str) -> str:
     cycle = CycleConfig.from_config(cfg)  # motion
     GradingConfig.from_config(cfg)  # grading
     RecordingSettings.from_config(cfg)  # recording
+    panel = panel_settings.from_config(cfg)  # panel
     stream = _stream(cfg.path, control)
     calibration.load_camera(svc.camera_calibration)
     he = calibration.load_handeye(svc.handeye)
@@ -39,7 +41,13 @@ def check(path: Path | str) -> str:
     b = control.bus
     return (f"{path}: ok: mode {svc.mode}; planner {cycle.method}; bus {b.interface} {b.channel} at {b.bitrate} bit/s, "
             f"SYNC {b.period * 1e3:g} ms; stream {stream}; valves {control.valves.backend}; socket {svc.socket}; "
-            f"data {svc.data_dir}; {built}")
+            f"data {svc.data_dir}; panel {_panel(panel)}; {built}")
+
+
+def _panel(p: panel_settings.PanelSettings) -> str:
+    if not p.enabled:
+        return "off"
+    return f"{p.listen}:{p.port}" + (" (commands need a login)" if p.login_required else "")
 
 
 MAX_TRAY_CELLS = 512  # the layout's cells; a plug tray has 32 to 288

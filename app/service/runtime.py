@@ -15,6 +15,7 @@ import queue
 import signal
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any, Protocol
@@ -23,6 +24,7 @@ from app.cell.cycle import FAULT, HOMING, IDLE, PAUSED, RUNNING, STOPPING, Cycle
 from app.cell.traybook import EMPTY, FAILED, PLANTED, UNKNOWN, TrayBook, TrayFull
 from app.control.loop import ControlLoop, Mode, Status
 from app.record.sink import Sink
+from app.service import operator
 from app.service.ctlsocket import COMMANDS
 from app.service.notify import Notifier, watchdog_interval
 from app.service.settings import ServiceSettings
@@ -35,6 +37,8 @@ ABORT_TIMEOUT = 5.0  # s for the controlled stop of an aborted cutting
 MAX_LAG = 0.2  # s behind the wall clock before a lockstep cell stops trying to catch up (it slips instead)
 RATE_WINDOW = 2.0  # s of wall time over which a lockstep cell's speed against real time is measured
 AT_REST = ("none", "wait", "released")  # phases in which the arm is not working on a cutting
+EVENTS = 30  # the last events the status carries
+DERIVED_S = 0.2  # s between recomputations of the operator's figures and the tracks in the status
 
 
 class ServedCell(Protocol):
@@ -72,6 +76,19 @@ class Service:
         self._measured: float | None = None  # the cell's time per wall time over the last window
         self._recorded = len(cell.cycle.records)
         self._snapshot: dict[str, Any] = {}
+        self._events: deque[dict[str, Any]] = deque(maxlen=EVENTS)
+        self._derived_key: tuple | None = None
+        self._derived_at = 0.0
+        self._derived_cache: dict[str, Any] = {}
+        self._event_seq = 0
+        self._last_fault: str | None = None
+        self._last_state = cell.cycle.state
+        # Figures: the shift is this process's life, the tray is since the book's tray last changed.
+        self._tray_id, self._tray_from = cell.book.tray_id, len(cell.cycle.records)
+        self._rejected_at_tray = len(cell.cycle.rejected)
+        inner = getattr(cell, "cell", None)
+        self._nodes = tuple(inner.control.bus.nodes) if inner is not None else ()
+        self._cfg = inner.cfg if inner is not None else None
         # The operator's way in: a socket whose accept thread died makes the service unhealthy (set by serve).
         self.socket_alive: Callable[[], bool] = lambda: True
         self._publish()
@@ -122,8 +139,9 @@ class Service:
 
     def run(self) -> int:
         """Step the cell until SIGTERM/SIGINT and a safe stop; the exit code (0 after an orderly stop)."""
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: self._stop_requested.set())
+        if threading.current_thread() is threading.main_thread():  # embedded elsewhere: request_stop() stops it
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(sig, lambda *_: self._stop_requested.set())
         notify = threading.Thread(target=self._notify_loop, name="notify", daemon=True)
         notify.start()
         self.notifier.ready(self.status_line())
@@ -220,9 +238,16 @@ class Service:
                 c.tray_replaced()
         if refuse is not None:
             log.info("operator: %s refused: %s", cmd, refuse)
+            self._event("refused", f"{cmd} refused: {refuse}")
             return {"ok": False, "error": f"{cmd}: {refuse}"}
         log.info("operator: %s", cmd)
+        self._event("operator", cmd)
         return {"ok": True, "state": c.state}
+
+    def _event(self, kind: str, text: str) -> None:
+        self._event_seq += 1
+        self._events.append({"seq": self._event_seq, "t": round(self.cell.t, 3), "at": time.strftime("%H:%M:%S"),
+                             "kind": kind, "text": text})
 
     def _after_step(self) -> None:
         c = self.cell.cycle
@@ -232,7 +257,20 @@ class Service:
         for rec in c.records[self._recorded:]:
             where = f"cell {rec.cell} of tray {c.book.tray_id}" if rec.cell is not None else "no cell"
             log.info("cutting (track %d): %s, %s", rec.track, rec.outcome, where)
+            cell_no = f"cell {rec.cell + 1} of tray {c.book.tray_id}" if rec.cell is not None else "no cell"
+            self._event("cutting", f"cutting {rec.track}: {rec.outcome}, {cell_no}")  # cells counted from 1
         self._recorded = len(c.records)
+        fault = self.loop.status.fault
+        text = None if fault is None else str(fault)
+        if text != self._last_fault:
+            self._last_fault = text
+            if fault is not None:
+                self._event("fault", operator.fault_advice(fault, self._nodes))
+            else:
+                self._event("operator", "fault cleared")
+        if c.state != self._last_state:
+            self._last_state = c.state
+            self._event("state", f"cell {c.state}")
         self._publish()
 
     def _rate(self) -> float | None:
@@ -245,6 +283,10 @@ class Service:
             next_cell: int | None = book.next_empty()
         except TrayFull:
             next_cell = None
+        if book.tray_id != self._tray_id:
+            self._tray_id, self._tray_from = book.tray_id, len(c.records)
+            self._rejected_at_tray = len(c.rejected)
+            self._event("operator", f"tray {book.tray_id}")
         self._snapshot = {
             "mode": self.settings.mode, "state": c.state, "phase": c.phase, "waiting": c.waiting,
             "t": round(self.cell.t, 3), "real_time": None if (rate := self._rate()) is None else round(rate, 3),
@@ -252,12 +294,41 @@ class Service:
                         "valves": asdict(st.valves)},
             "tray": {"id": book.tray_id, "cells": book.cells, "planted": book.count(PLANTED),
                      "failed": book.count(FAILED), "unknown": book.count(UNKNOWN), "empty": book.count(EMPTY),
-                     "next_cell": next_cell},
+                     "next_cell": next_cell, "rows": self._cfg.tray.rows if self._cfg else None,
+                     "cols": self._cfg.tray.cols if self._cfg else None, "map": list(book.state)},
             "cuttings": {"handled": len({r.track for r in c.records}),  # a miss gone for again counts once
-                         "planted": sum(r.outcome == "planted" for r in c.records)},
+                         "planted": sum(r.outcome == "planted" for r in c.records),
+                         "rejected": len(c.rejected)},
+            **self._derived(c, st),
+            "events": list(self._events),
             "stopping": self._stop_phase is not None,
             "_at": time.monotonic(),
         }
+
+    def _derived(self, c: Cycle, st: Status) -> dict[str, Any]:
+        """What the operator's view derives from the cycle, recomputed when a cutting ends or a fault changes,
+        else at most every DERIVED_S: the loop's step must not pay for it 250 times a second."""
+        now = time.monotonic()
+        key = (len(c.records), len(c.rejected), self._tray_from, c.phase, st.fault is None)
+        if key == self._derived_key and now - self._derived_at < DERIVED_S:
+            return self._derived_cache
+        tracks = c.tracker.tracks() if c.tracker is not None else []
+        cur = c._cur if c.phase not in AT_REST else None
+        nxt = c._next
+        self._derived_key, self._derived_at = key, now
+        self._derived_cache = {
+            "fault_advice": operator.fault_advice(st.fault, self._nodes),
+            # The cutting in the jaws (or on its way to them), the next target, what the tracker holds.
+            "hand": None if cur is None else {"track": cur.track, "cell": cur.cell},
+            "target_track": None if nxt is None else int(nxt.track.ident),
+            "tracks": [{"id": int(t.ident), "x": round(float(t.xy[0]), 4), "y": round(float(t.xy[1]), 4),
+                        "z": round(float(t.z), 4), "confirmed": bool(t.confirmed)} for t in tracks],
+            "figures": None if self._cfg is None else {
+                "tray": operator.figures(c.records[self._tray_from:], len(c.rejected) - self._rejected_at_tray,
+                                         self._cfg, self.cell.t),
+                "shift": operator.figures(c.records, len(c.rejected), self._cfg, self.cell.t)},
+        }
+        return self._derived_cache
 
     def _begin_stop(self) -> None:
         c = self.cell.cycle
