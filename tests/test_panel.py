@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import socket
 import threading
 import time
 from dataclasses import replace
@@ -20,7 +21,7 @@ from app.control.supervisor import Fault, FaultKind
 from app.panel import settings as panel_settings
 from app.panel.auth import check_password, hash_password
 from app.panel.camera import attach
-from app.panel.server import build_app
+from app.panel.server import PanelError, PanelServer, build_app
 from app.panel.settings import PanelSettings
 from app.record.sink import NullSink
 from app.service import commands, operator
@@ -156,7 +157,13 @@ def test_beyond_this_machine_viewing_is_open_and_commands_need_the_password(serv
 
 def test_the_status_is_pushed_and_a_client_that_never_reads_holds_up_no_one(served):
     async def scenario(client: TestClient):
-        stalled = await client.ws_connect("/api/events")  # never read from
+        # A client that asks for the push and then never reads a byte, with a receive buffer as small as it gets.
+        stalled = socket.socket()
+        stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024)
+        stalled.connect((client.host, client.port))
+        stalled.sendall(b"GET /api/events HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
+                        b"Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+                        b"Sec-WebSocket-Version: 13\r\n\r\n")
         live = await client.ws_connect("/api/events")
         got = []
         end = time.monotonic() + 30
@@ -167,7 +174,7 @@ def test_the_status_is_pushed_and_a_client_that_never_reads_holds_up_no_one(serv
         assert len({s["t"] for s in got}) == len(got)  # each a newer state, none repeated
         r = await client.get("/api/status")  # and the rest of the panel still answers
         assert r.status == 200
-        await stalled.close()
+        stalled.close()
         await live.close()
 
     _run(served, scenario)
@@ -185,7 +192,9 @@ def test_the_live_view_is_encoded_only_while_watched(served):
         assert r.headers["Content-Type"].startswith("multipart/x-mixed-replace")
         buf = b""
         while buf.count(b"\xff\xd9") < 2:  # two whole JPEGs
-            buf += await r.content.read(65536)
+            chunk = await asyncio.wait_for(r.content.read(65536), 30)
+            assert chunk, "the stream ended"
+            buf += chunk
         assert buf.startswith(b"--frame\r\nContent-Type: image/jpeg") and b"\xff\xd8" in buf
         r.close()
         end = time.monotonic() + 10
@@ -194,6 +203,32 @@ def test_the_live_view_is_encoded_only_while_watched(served):
         assert view.viewers == 0
 
     _run(served, scenario)
+
+
+def test_a_page_of_another_site_or_name_cannot_command_the_cell(served):
+    async def scenario(client: TestClient):
+        csrf = (await (await client.get("/api/session")).json())["csrf"]
+        # DNS rebinding: a page of evil.example whose name now points to 127.0.0.1.
+        r = await client.get("/api/session", headers={"Host": "evil.example:8080"})
+        assert r.status == 403 and "answers to 127.0.0.1" in (await r.json())["error"]
+        r = await client.post("/api/command/resume", headers={"X-CSRF-Token": csrf,
+                                                               "Origin": "http://evil.example"})
+        assert r.status == 403 and "another site" in (await r.json())["error"]
+        host = f"{client.host}:{client.port}"
+        r = await client.post("/api/command/resume", headers={"X-CSRF-Token": csrf, "Origin": f"http://{host}"})
+        assert r.status == 409  # its own page: heard, and refused by the cell's rules (not paused)
+
+    _run(served, scenario)
+
+
+def test_systemd_socket_elsewhere_than_the_configuration_says_is_refused():
+    sock = socket.create_server(("127.0.0.1", 0))
+    try:
+        with pytest.raises(PanelError, match="listens on 127.0.0.1, panel.listen says 10.0.0.5.*install.sh"):
+            PanelServer(lambda req: {}, PanelSettings(listen="10.0.0.5", password_hash=hash_password(PASSWORD)),
+                        sock=sock)
+    finally:
+        sock.close()
 
 
 def test_panel_settings_refuse_what_would_not_run(tmp_path):
@@ -240,10 +275,10 @@ def test_the_figures_count_a_retried_cutting_once_and_judge_only_what_the_cell_m
     cfg = config.load()
     incl = np.radians(75)
     recs = [CuttingRecord(1, 0, 0.0, outcome="missed"),
-            CuttingRecord(1, 0, 5.0, outcome="planted", stem_length_sigma=0.0004, inclination=incl),
-            CuttingRecord(2, 1, 10.0, outcome="planted", stem_length_sigma=0.002, inclination=incl),
-            CuttingRecord(3, None, 15.0, outcome="missed")]
-    f = operator.figures(recs, rejected=2, cfg=cfg, t_now=3600.0)
+            CuttingRecord(1, 0, 5.0, t_end=9.0, outcome="planted", stem_length_sigma=0.0004, inclination=incl),
+            CuttingRecord(2, 1, 1790.0, t_end=1800.0, outcome="planted", stem_length_sigma=0.002, inclination=incl),
+            CuttingRecord(3, None, 1800.0, outcome="missed")]
+    f = operator.figures(recs, rejected=2, cfg=cfg)  # two stuck in the half hour from the first start
     assert f["planted"] == 2 and f["missed_pct"] == pytest.approx(33.3) and f["rejected"] == 2
     assert f["depth_ok_pct"] == 50.0  # the second's length was too uncertain to be sure of its depth
-    assert f["upright_pct"] == 100.0 and f["per_hour"] == 2
+    assert f["upright_pct"] == 100.0 and f["per_hour"] == 4

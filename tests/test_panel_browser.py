@@ -51,7 +51,7 @@ def panel(tmp_path_factory):
     url = f"http://127.0.0.1:{listener.getsockname()[1]}/"
     proc = subprocess.Popen(
         [sys.executable, "-c", ACTIVATE, str(listener.fileno()), "serve", "--sim", "--socket", str(work / "ctl.sock"),
-         "--data-dir", str(work / "data"), "--recording-dir", str(work / "rec"), "--cuttings", "4"],
+         "--data-dir", str(work / "data"), "--recording-dir", str(work / "rec"), "--cuttings", "6"],
         cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=out, stderr=subprocess.STDOUT,
         pass_fds=(listener.fileno(),))
     listener.close()  # the service's now

@@ -11,12 +11,14 @@ the password."""
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import json
 import logging
 import os
 import socket
 import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +35,10 @@ STATIC = Path(__file__).with_name("static")
 COOKIE = "cuttage_session"
 PUSH_S = 0.2  # s between status pushes to a client (at most)
 SEND_TIMEOUT = 5.0  # s a client may take to take one push before it is dropped
-LOGIN_DELAY = 1.0  # s before a wrong password is answered
+LOGIN_DELAY = 1.0  # s before a wrong password is answered, doubled per failure from that address (to 30 s)
+MAX_PUSH_CLIENTS, MAX_VIEWERS = 32, 8  # connections beyond these are refused (503)
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
+PUSHER = web.AppKey("pusher", asyncio.Task)
 PANEL_COMMANDS = tuple(c for c in COMMANDS if c != "status")
 LISTEN_FDS_START = 3  # sd_listen_fds(3)
 
@@ -71,12 +76,52 @@ def inherited_socket() -> socket.socket | None:
 def build_app(handle: Callable[[dict[str, Any]], dict[str, Any]], settings: PanelSettings,
               view: CameraView | None = None) -> web.Application:
     """The panel as an aiohttp application: `handle` is the service's (app.service.runtime.Service.handle)."""
-    app = web.Application(client_max_size=16 * 1024)
     sessions = Sessions(settings.session_s)
+    # Commands wait up to 2 s for the loop, logins ~50 ms of scrypt each: each on threads of their own, logins
+    # one at a time, so neither can take the other's threads (nor the cores) from the cell.
+    commands_pool = ThreadPoolExecutor(2, thread_name_prefix="panel-cmd")
+    login_pool = ThreadPoolExecutor(1, thread_name_prefix="panel-login")
+    failures: dict[str, int] = {}
+    push = {"text": "", "seq": 0}  # the status as the push sends it, serialised once for every client
+    counts = {"push": 0, "view": 0}
+
+    @web.middleware
+    async def same_origin(request: web.Request, handler):
+        # On the loopback address only this machine's names are ours: another name is a page that rebound its
+        # DNS to 127.0.0.1. A state change must come from a page of the panel's own origin.
+        host = request.headers.get("Host", "")
+        if settings.loopback and host.rsplit(":", 1)[0] not in LOOPBACK_HOSTS:
+            return _error(403, f"this panel answers to 127.0.0.1, not {host!r}")
+        origin = request.headers.get("Origin")
+        if request.method == "POST" and origin is not None and origin not in (f"http://{host}", f"https://{host}"):
+            return _error(403, "a command from another site's page is refused")
+        return await handler(request)
+
+    app = web.Application(client_max_size=16 * 1024, middlewares=[same_origin])
 
     def status() -> dict[str, Any]:
         reply = handle({"cmd": "status"})
         return reply.get("status", {}) if reply.get("ok") else {"error": reply.get("error")}
+
+    async def pusher(_: web.Application) -> None:
+        while True:
+            snap = status()
+            snap.pop("age_s", None)
+            text = json.dumps(snap)
+            if text != push["text"]:
+                push["text"], push["seq"] = text, push["seq"] + 1
+            await asyncio.sleep(PUSH_S)
+
+    async def start_pusher(a: web.Application) -> None:
+        a[PUSHER] = asyncio.ensure_future(pusher(a))
+
+    async def stop(a: web.Application) -> None:
+        a[PUSHER].cancel()
+        commands_pool.shutdown(wait=False)
+        login_pool.shutdown(wait=False)
+
+    app.on_startup.append(start_pusher)
+    app.on_cleanup.append(stop)
 
     def session_of(request: web.Request):
         return sessions.get(request.cookies.get(COOKIE))
@@ -106,11 +151,16 @@ def build_app(handle: Callable[[dict[str, Any]], dict[str, Any]], settings: Pane
             return _error(400, "send {\"password\": \"...\"}")
         if not settings.password_hash:
             return _error(400, "no login on this panel: it listens on this machine only")
-        ok = await asyncio.get_running_loop().run_in_executor(None, check_password, pw, settings.password_hash)
+        who = request.remote or "?"
+        ok = await asyncio.get_running_loop().run_in_executor(login_pool, check_password, pw, settings.password_hash)
         if not ok:
-            await asyncio.sleep(LOGIN_DELAY)
-            log.warning("panel: a wrong password from %s", request.remote)
+            failures[who] = n = failures.get(who, 0) + 1
+            if len(failures) > 1024:  # a flood of addresses: forget the oldest
+                failures.pop(next(iter(failures)))
+            await asyncio.sleep(min(30.0, LOGIN_DELAY * 2 ** (n - 1)))
+            log.warning("panel: a wrong password from %s (%d in a row)", who, n)
             return _error(401, "wrong password")
+        failures.pop(who, None)
         token, csrf = sessions.open()
         log.info("panel: login from %s", request.remote)
         resp = web.json_response({"ok": True, "csrf": csrf})
@@ -132,55 +182,47 @@ def build_app(handle: Callable[[dict[str, Any]], dict[str, Any]], settings: Pane
             return _error(401, "log in first" if settings.login_required else "no session: reload the page")
         if request.headers.get("X-CSRF-Token") != s.csrf:
             return _error(403, "missing or stale CSRF token: reload the page")
-        reply = await asyncio.get_running_loop().run_in_executor(None, handle, {"cmd": cmd})
+        reply = await asyncio.get_running_loop().run_in_executor(commands_pool, handle, {"cmd": cmd})
         log.info("panel: %s from %s: %s", cmd, request.remote, "ok" if reply.get("ok") else reply.get("error"))
         return web.json_response(reply, status=200 if reply.get("ok") else 409)
 
-    async def events(request: web.Request) -> web.WebSocketResponse:
-        ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=4096)
-        await ws.prepare(request)
-        reader = asyncio.ensure_future(_drain(ws))  # a client sends nothing; its closing ends the push
-        last = None
+    async def events(request: web.Request) -> web.StreamResponse:
+        if counts["push"] >= MAX_PUSH_CLIENTS:
+            return _error(503, f"already {MAX_PUSH_CLIENTS} panels connected")
+        counts["push"] += 1
         try:
-            while not ws.closed and not reader.done():
-                snap = status()
-                snap.pop("age_s", None)
-                text = json.dumps(snap)
-                if text != last:
-                    try:
-                        await asyncio.wait_for(ws.send_str(text), SEND_TIMEOUT)
-                    except (asyncio.TimeoutError, ConnectionError):
-                        log.info("panel: a client too slow to take the status (%s): dropped", request.remote)
-                        break
-                    last = text
-                await asyncio.sleep(PUSH_S)
+            ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=4096)
+            await ws.prepare(request)
+            reader = asyncio.ensure_future(_drain(ws))  # a client sends nothing; its closing ends the push
+            sent = -1
+            try:
+                while not ws.closed and not reader.done():
+                    if push["seq"] != sent and push["text"]:
+                        seq = push["seq"]
+                        try:
+                            await asyncio.wait_for(ws.send_str(push["text"]), SEND_TIMEOUT)
+                        except (asyncio.TimeoutError, ConnectionError):
+                            log.info("panel: a client too slow to take the status (%s): dropped", request.remote)
+                            break
+                        sent = seq
+                    await asyncio.sleep(PUSH_S)
+            finally:
+                reader.cancel()
+                await ws.close()
+            return ws
         finally:
-            reader.cancel()
-            await ws.close()
-        return ws
+            counts["push"] -= 1
 
     async def camera(request: web.Request) -> web.StreamResponse:
         if view is None:
             return _error(404, "no camera view on this cell")
-        resp = web.StreamResponse(headers={"Content-Type": "multipart/x-mixed-replace; boundary=frame",
-                                           "Cache-Control": "no-store"})
-        await resp.prepare(request)
-        view.watch()
-        sent = None
+        if counts["view"] >= MAX_VIEWERS:
+            return _error(503, f"already {MAX_VIEWERS} viewers of the camera")
+        counts["view"] += 1
         try:
-            while True:
-                got = view.latest()
-                if got is not None and got[0] != sent:
-                    seq, jpeg = got
-                    head = f"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n\r\n".encode()
-                    await asyncio.wait_for(resp.write(head + jpeg + b"\r\n"), SEND_TIMEOUT)
-                    sent = seq
-                await asyncio.sleep(view.period / 2)
-        except (asyncio.TimeoutError, ConnectionError, asyncio.CancelledError):
-            pass
+            return await _stream_camera(request, view)
         finally:
-            view.unwatch()
-        return resp
+            counts["view"] -= 1
 
     app.router.add_get("/", index)
     app.router.add_static("/static/", STATIC, show_index=False)
@@ -192,6 +234,29 @@ def build_app(handle: Callable[[dict[str, Any]], dict[str, Any]], settings: Pane
     app.router.add_get("/api/events", events)
     app.router.add_get("/api/camera.mjpg", camera)
     return app
+
+
+async def _stream_camera(request: web.Request, view: CameraView) -> web.StreamResponse:
+    """The live view as MJPEG (multipart/x-mixed-replace: an <img> shows it, no script, no polling by the page)."""
+    resp = web.StreamResponse(headers={"Content-Type": "multipart/x-mixed-replace; boundary=frame",
+                                       "Cache-Control": "no-store"})
+    await resp.prepare(request)
+    view.watch()
+    sent = None
+    try:
+        while True:
+            got = view.latest()
+            if got is not None and got[0] != sent:
+                seq, jpeg = got
+                head = f"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n\r\n".encode()
+                await asyncio.wait_for(resp.write(head + jpeg + b"\r\n"), SEND_TIMEOUT)
+                sent = seq
+            await asyncio.sleep(view.period / 2)
+    except (asyncio.TimeoutError, ConnectionError, asyncio.CancelledError):
+        pass
+    finally:
+        view.unwatch()
+    return resp
 
 
 async def _drain(ws: web.WebSocketResponse) -> None:
@@ -224,7 +289,13 @@ class PanelServer:
 
     def __init__(self, handle: Callable[[dict[str, Any]], dict[str, Any]], settings: PanelSettings,
                  view: CameraView | None = None, sock: socket.socket | None = None) -> None:
-        """sock: a listening socket to serve on (systemd's, inherited_socket()); else it binds settings' own."""
+        """sock: a listening socket to serve on (systemd's, inherited_socket()); else it binds settings' own. Who
+        may command follows settings.listen, so systemd's socket must listen there too."""
+        if sock is not None:
+            bound = sock.getsockname()[0]
+            if ipaddress.ip_address(bound) != ipaddress.ip_address(settings.listen):
+                raise PanelError(f"panel: systemd's socket (cuttage.socket) listens on {bound}, panel.listen says "
+                                 f"{settings.listen}: run systemd/install.sh again to write the socket anew")
         self.handle, self.settings, self.view, self.sock = handle, settings, view, sock
         self.url = ""
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -261,8 +332,10 @@ class PanelServer:
                 site = web.TCPSite(self._runner, s.listen, s.port, reuse_address=True)
             loop.run_until_complete(site.start())
         except OSError as e:
-            self._error = (f"panel: cannot listen on {s.listen}:{s.port}: {e.strerror} "
-                           "(another service there? set panel.port, or panel.enabled = false)")
+            hint = ("under systemd the panel's socket comes from cuttage.socket: run systemd/install.sh again"
+                    if os.environ.get("INVOCATION_ID") else
+                    "another service there? set panel.port, or panel.enabled = false")
+            self._error = f"panel: cannot listen on {s.listen}:{s.port}: {e.strerror} ({hint})"
             self._started.set()
             return
         host, port = site._server.sockets[0].getsockname()[:2]  # the chosen port, where it is 0

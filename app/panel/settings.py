@@ -82,8 +82,8 @@ def socket_unit(s: PanelSettings) -> str:
     host = f"[{s.listen}]" if ip.version == 6 else s.listen
     return (f"{SOCKET_UNIT_MARK} from [panel] of the cell's configuration: the operator's panel on {host}:{s.port}.\n"
             "[Unit]\nDescription=Cuttage cell: the operator's panel (its listening socket, for cuttage.service)\n"
-            "# Started with the service and stopped with it: a browser that reconnects must not start a cell the\n"
-            "# operator stopped.\nPartOf=cuttage.service\n\n"
+            "# Started with the service and stopped whenever it stops (by a person, or by exiting for good): a\n"
+            "# browser that reconnects must never start a cell that is meant to stand.\nBindsTo=cuttage.service\n\n"
             f"[Socket]\nListenStream={host}:{s.port}\nFileDescriptorName=panel\nNoDelay=yes\n"
             f"IPAddressDeny=any\nIPAddressAllow={allow}\n\n[Install]\nWantedBy=cuttage.service\n")
 

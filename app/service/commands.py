@@ -255,7 +255,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
             server.start()
             service.socket_alive = server.alive
             if ps.enabled and not args.no_panel:
-                panel = _panel(cell, service, ps, camera)
+                try:
+                    panel = _panel(cell, service, ps, camera)
+                except PanelError as e:  # the cell runs on without its page: ctl still commands it
+                    log.error("%s; the cell runs without its panel (python -m app ctl still works)", e)
         except BaseException as e:
             if panel is not None:
                 panel.close()
@@ -263,7 +266,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             sink.close()
             if isinstance(e, SocketPathTaken):
                 raise UsageError(f"app serve: {e}") from None
-            if isinstance(e, (CtlError, PanelError)):
+            if isinstance(e, CtlError):
                 raise StartError(str(e)) from None
             raise
         try:

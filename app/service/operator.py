@@ -50,8 +50,10 @@ def fault_advice(fault: Fault | None, nodes: Sequence[int] = ()) -> str:
         text = ADVICE.get(fault.kind, "{why}: Reset; call service if it recurs").format(who=who, why=fault.message)
     return text[:1].upper() + text[1:]
 
-def figures(records: Sequence[CuttingRecord], rejected: int, cfg: CellConfig, t_now: float) -> dict:
+def figures(records: Sequence[CuttingRecord], rejected: int, cfg: CellConfig) -> dict:
     """Cuttings an hour, depth qualified, upright, missed and rejected over `records` (a tray's or a shift's).
+    The hour's rate is over the work done: from the first cutting's start to the last one's end, so a pause
+    does not lower it and the figures change only as cuttings end.
 
     The cell judges its own work where it cannot see into the medium: a cutting counts as depth qualified where
     the length it measured was certain enough (2σ) to put the cut end inside the configured depth range, and
@@ -63,7 +65,8 @@ def figures(records: Sequence[CuttingRecord], rejected: int, cfg: CellConfig, t_
     depth_ok = [math.isfinite(r.stem_length_sigma) and 2 * r.stem_length_sigma <= margin for r in planted]
     upright = [ins.inclination_range[0] - 1e-6 <= r.inclination <= ins.inclination_range[1] + 1e-6 for r in planted]
     t0 = min((r.t_start for r in records), default=math.nan)
-    hours = (t_now - t0) / 3600 if math.isfinite(t0) else 0.0
+    t1 = max((r.t_end for r in planted), default=math.nan)
+    hours = (t1 - t0) / 3600 if math.isfinite(t0) and math.isfinite(t1) else 0.0
 
     def pct(v: list[bool]) -> float | None:
         return round(100 * sum(v) / len(v), 1) if v else None
@@ -75,5 +78,5 @@ def figures(records: Sequence[CuttingRecord], rejected: int, cfg: CellConfig, t_
         "upright_pct": pct(upright),
         "missed_pct": round(100 * (len(last) - len(planted)) / len(last), 1) if last else None,
         "outcomes": dict(Counter(r.outcome for r in last.values())),
-        "rejected": rejected,
+        "rejected": max(0, rejected),
     }

@@ -80,6 +80,8 @@ class Service:
         self._derived_key: tuple | None = None
         self._derived_at = 0.0
         self._derived_cache: dict[str, Any] = {}
+        self._figures_key: tuple | None = None
+        self._figures_cache: dict[str, Any] | None = None
         self._event_seq = 0
         self._last_fault: str | None = None
         self._last_state = cell.cycle.state
@@ -323,12 +325,22 @@ class Service:
             "target_track": None if nxt is None else int(nxt.track.ident),
             "tracks": [{"id": int(t.ident), "x": round(float(t.xy[0]), 4), "y": round(float(t.xy[1]), 4),
                         "z": round(float(t.z), 4), "confirmed": bool(t.confirmed)} for t in tracks],
-            "figures": None if self._cfg is None else {
-                "tray": operator.figures(c.records[self._tray_from:], len(c.rejected) - self._rejected_at_tray,
-                                         self._cfg, self.cell.t),
-                "shift": operator.figures(c.records, len(c.rejected), self._cfg, self.cell.t)},
+            "figures": self._figures(c),
         }
         return self._derived_cache
+
+    def _figures(self, c: Cycle) -> dict[str, Any] | None:
+        """This tray's and this shift's figures, recomputed only as cuttings end (they walk the shift's records)."""
+        if self._cfg is None:
+            return None
+        key = (len(c.records), len(c.rejected), self._tray_from)
+        if key != self._figures_key:
+            self._figures_key = key
+            self._figures_cache = {
+                "tray": operator.figures(c.records[self._tray_from:], len(c.rejected) - self._rejected_at_tray,
+                                         self._cfg),
+                "shift": operator.figures(c.records, len(c.rejected), self._cfg)}
+        return self._figures_cache
 
     def _begin_stop(self) -> None:
         c = self.cell.cycle

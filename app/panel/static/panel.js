@@ -86,10 +86,14 @@ function ask(text) {
 
 async function command(cmd, confirmText) {
   if (confirmText && !(await ask(confirmText))) return;
+  const send = () => fetch(`/api/command/${cmd}`, { method: "POST", headers: { "X-CSRF-Token": csrf || "" } });
   try {
-    const r = await fetch(`/api/command/${cmd}`, { method: "POST", headers: { "X-CSRF-Token": csrf || "" } });
+    let r = await send();
+    if (r.status === 401 || r.status === 403) {  // the service restarted since: a new session, then once more
+      await session();
+      if (!loginRequired || loggedIn) r = await send();
+    }
     const body = await r.json();
-    if (r.status === 401 || r.status === 403) await session();
     toast(body.ok ? "" : body.error);
   } catch (e) {
     toast(`the cell did not answer (${e})`);
@@ -105,7 +109,8 @@ async function session() {
 }
 
 function connect(delay) {
-  const ws = new WebSocket(`ws://${location.host}/api/events`);
+  const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/events`);
+  ws.onopen = () => { session().catch(() => {}); };  // a restarted service has forgotten our session
   ws.onmessage = (m) => { delay = 500; render(JSON.parse(m.data)); };
   ws.onclose = () => {
     $("state").textContent = "no connection to the cell";
@@ -127,4 +132,4 @@ $("login").addEventListener("submit", async (e) => {
   await session();
 });
 $("camera").addEventListener("error", () => setTimeout(() => { $("camera").src = "/api/camera.mjpg?" + Date.now(); }, 2000));
-session().then(() => connect(500));
+connect(500);
