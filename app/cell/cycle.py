@@ -253,6 +253,16 @@ class Cycle:
     def state(self) -> str:
         return self._state
 
+    @property
+    def in_hand(self) -> CuttingRecord | None:
+        """The cutting the arm works on, from the approach to its release; None between cuttings."""
+        return self._cur if self.phase not in (Phase.NONE, Phase.HOMING, Phase.WAIT, Phase.RELEASED) else None
+
+    @property
+    def next_target(self) -> int | None:
+        """The track chosen as the next target, if one is."""
+        return None if self._next is None else int(self._next.track.ident)
+
     @state.setter
     def state(self, new: str) -> None:
         if new != self._state:

@@ -311,18 +311,17 @@ class Service:
         """What the operator's view derives from the cycle, recomputed when a cutting ends or a fault changes,
         else at most every DERIVED_S: the loop's step must not pay for it 250 times a second."""
         now = time.monotonic()
-        key = (len(c.records), len(c.rejected), self._tray_from, c.phase, st.fault is None)
+        key = (len(c.records), len(c.rejected), self._tray_from, c.phase, c.next_target, st.fault is None)
         if key == self._derived_key and now - self._derived_at < DERIVED_S:
             return self._derived_cache
         tracks = c.tracker.tracks() if c.tracker is not None else []
-        cur = c._cur if c.phase not in AT_REST else None
-        nxt = c._next
+        cur = c.in_hand
         self._derived_key, self._derived_at = key, now
         self._derived_cache = {
             "fault_advice": operator.fault_advice(st.fault, self._nodes),
             # The cutting in the jaws (or on its way to them), the next target, what the tracker holds.
             "hand": None if cur is None else {"track": cur.track, "cell": cur.cell},
-            "target_track": None if nxt is None else int(nxt.track.ident),
+            "target_track": c.next_target,
             "tracks": [{"id": int(t.ident), "x": round(float(t.xy[0]), 4), "y": round(float(t.xy[1]), 4),
                         "z": round(float(t.z), 4), "confirmed": bool(t.confirmed)} for t in tracks],
             "figures": self._figures(c),
