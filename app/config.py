@@ -208,8 +208,7 @@ OPTIONAL_KEYS = {
     "bus.drives": ("eds",),
     "camera": ("calibration", "handeye", "registration"),
     "service": ("weights", "socket_group"),
-    "motion": ("lift", "approach", "retract", "close_s", "open_s", "push_s", "retries", "hold_at", "hold_s",
-               "close_settle_s"),
+    "motion": ("lift", "approach", "retract", "close_s", "open_s", "push_s", "retries", "hold_at", "hold_s"),
     "panel": ("enabled", "listen", "port", "password_hash", "camera_fps"),
 }
 

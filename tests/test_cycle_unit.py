@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from app.cell.assembly import make_cycle
-from app.cell.cycle import SENSE_PERIODS, Phase
+from app.cell.cycle import Phase
 from app.cell.traybook import EMPTY, PLANTED, RESERVED, TrayBook
 from app.perception.belt import BeltTimeline
 from app.perception.tracker import TrackState
@@ -114,27 +114,6 @@ def test_one_cutting_goes_through_every_phase_with_the_valves_in_order(rig):
     assert rec.outcome == "planted" and rec.track == 0 and tracks.retired == [0]  # the most downstream first
     assert book.state[rec.cell] == PLANTED and rec.t_start < rec.t_grasp < rec.t_insert <= t
     assert 0 < rec.lower_bound_s < rec.t_end - rec.t_start
-
-
-def test_the_jaws_are_switched_to_meet_the_stem_just_after_the_arm_stops_and_judged_once_they_have(rig):
-    cycle, fake, tracks, book = rig
-    cc = cycle.cc
-    cycle.start(0.0)
-    switched: dict[str, float] = {}
-
-    def note() -> bool:
-        if ("gripper", True) in fake.valves and "at" not in switched:
-            switched.update(at=fake.now, arrives=fake.until)
-        return bool(cycle.records)
-
-    _run(cycle, fake, 0.0, note)
-    rec = cycle.records[0]
-    # The valve goes on close_s − close_settle_s before the arm arrives (to a control period), while it moves.
-    lead = switched["arrives"] - switched["at"]
-    assert abs(lead - (cc.close_s - cc.close_settle_s)) <= PERIOD + 1e-9 and lead > 0
-    # The jaws are judged (grasped or missed) only once they have stopped and the sensor's reading is in.
-    assert rec.t_grasp - switched["at"] >= cc.close_s + SENSE_PERIODS * PERIOD - 1e-9
-    assert rec.t_grasp - switched["arrives"] < cc.close_s  # and the valve's time overlapped the motion
 
 
 def test_a_grasp_on_nothing_gives_the_cell_back_and_goes_for_the_cutting_once_more(rig):

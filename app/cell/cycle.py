@@ -52,8 +52,6 @@ SAME_STEM_LENGTH = 0.09  # m up the stem from a petiole where another petiole is
 # m between the cut ends paired with two petioles on one axis beyond which they are of two cuttings (two tracks of one
 # petiole differ by a few mm where one was paired with a root or a leaf's edge)
 OTHER_END = 0.03
-# Control periods from the jaws stopping to the cell reading it: the I/O node's next TPDO, the loop's status.
-SENSE_PERIODS = 3
 
 
 class CellState(Named):
@@ -130,9 +128,6 @@ class CycleConfig:
     close_s: float = 0.10  # pneumatic actuation times
     open_s: float = 0.08
     push_s: float = 0.15
-    # s the arm rests at the grasp before the jaws meet the stem: the gripper's valve is switched close_s less
-    # this before the arm arrives, so the jaws travel while the arm makes its last millimetres
-    close_settle_s: float = 0.02
     method: CellPlanner = CellPlanner.TOPP
     max_sigma: float = 0.002  # m: a target whose predicted position is less certain is refused
     max_yaw_sigma: float = math.radians(3)  # the jaws tolerate a turn of 20°; the yaw must be far surer
@@ -162,7 +157,7 @@ class CycleConfig:
             raise ConfigError(cfg.path, "motion.planner", f"one of {', '.join(planner.CELL_PLANNERS)}", method)
         method = CellPlanner(method)
         kw: dict = {"method": method}
-        for key in ("lift", "approach", "retract", "close_s", "open_s", "push_s", "hold_s", "close_settle_s"):
+        for key in ("lift", "approach", "retract", "close_s", "open_s", "push_s", "hold_s"):
             if r.has(key):
                 kw[key] = r.number(key, positive=True)
         if r.has("retries"):
@@ -344,8 +339,6 @@ class Cycle:
         self._belt_due(now)
         if now >= self._scan_at:
             self._scan_left(now)
-        if self.phase == Phase.APPROACH and now >= self._deadline - max(0.0, self.cc.close_s - self.cc.close_settle_s):
-            self._close(now)
         if self.arm.busy():
             return
         if self.phase == Phase.HOMING:  # homed; a stop while homing ends here too, not in a phase it never leaves
@@ -363,7 +356,8 @@ class Cycle:
                 return
             self._start_cutting(now)
         elif self.phase == Phase.APPROACH:
-            self._close(now)
+            self.arm.set_valve("gripper", True)
+            self.phase, self._deadline = Phase.CLOSING, now + self.cc.close_s
         elif self.phase == Phase.CLOSING and now >= self._deadline:
             self._grasped(now)
         elif self.phase == Phase.TRANSFER:
@@ -382,13 +376,6 @@ class Cycle:
         elif self.phase == Phase.OPENING and now >= self._deadline:
             self.arm.set_valve("push", False)
             self._finish(now)
-
-    def _close(self, now: float) -> None:
-        """The gripper's valve on; the jaws are judged once they have stopped and the sensor has said so (its
-        reading reaches the cell SENSE_PERIODS control periods later)."""
-        self.arm.set_valve("gripper", True)
-        self.phase = Phase.CLOSING
-        self._deadline = max(now + self.cc.close_s, self._deadline) + SENSE_PERIODS * self.model_period
 
     # The belt.
     def _belt_now(self, now: float, running: bool) -> None:

@@ -403,7 +403,6 @@ class SimIoNode(SimNode):
         self.estop_pressed = False
         # A stem between the jaws keeps them from closing fully: the sensor then reads open. Set by the world.
         self.jaws_blocked = False
-        self.jaws_moving = False  # still travelling after the valve switched: the sensor reads open meanwhile
         self._bits = (gripper_bit, gripper_closed_bit, estop_bit)
 
     def _read_live(self, index: int, subindex: int, od: cod.ODVariable) -> int | None:
@@ -417,7 +416,7 @@ class SimIoNode(SimNode):
     def inputs(self) -> int:
         gripper, closed, estop = self._bits
         b = 0
-        if closed is not None and self.outputs >> gripper & 1 and not self.jaws_blocked and not self.jaws_moving:
+        if closed is not None and self.outputs >> gripper & 1 and not self.jaws_blocked:
             b |= 1 << closed
         if estop is not None and not self.estop_pressed:
             b |= 1 << estop

@@ -211,7 +211,6 @@ class TwinPlant:
         self.results: list[dict] = []  # per insertion: the world's truth of it
         self._outputs = 0
         self._drop_at: float | None = None
-        self._closing_at: float | None = None  # when the jaws, travelling, meet what lies between them
         self._grasp_err: list[float] = []
         if threaded:
             self.drives.after_frames = self._react_now
@@ -258,17 +257,12 @@ class TwinPlant:
         pushed, was_pushed = out >> bits.cylinder & 1, was >> bits.cylinder & 1
         belt, was_belt = out >> bits.belt & 1, was >> bits.belt & 1
         self._outputs = out
-        if (out == was and (self._drop_at is None or now < self._drop_at)
-                and (self._closing_at is None or now < self._closing_at)):
+        if out == was and (self._drop_at is None or now < self._drop_at):
             return
         with self.lock:
             if belt != was_belt:
                 self.world.set_belt(now, bool(belt))
             if closed and not was_closed:
-                self._closing_at, io.jaws_moving = now + self.world.wc.jaw_close_s, True
-            if closed and self._closing_at is not None and now >= self._closing_at:
-                # The jaws meet: on the stem that lies between them now, wherever the arm is now.
-                self._closing_at, io.jaws_moving = None, False
                 tool = self._tool()
                 self.world.advance(now)
                 before = {p.ident: p.petiole(self.world.cfg.belt.height) for p in self.world.on_belt}
@@ -283,7 +277,6 @@ class TwinPlant:
                                      **self.world.insert(self.held, self._tool())})
             if not closed and was_closed:
                 self.held, io.jaws_blocked = None, False
-                self._closing_at, io.jaws_moving = None, False
             if self.held is not None and self._drop_at is not None and now >= self._drop_at:
                 log.info("the cutting fell from the gripper")
                 self.held, io.jaws_blocked, self._drop_at = None, False, None

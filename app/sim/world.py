@@ -50,9 +50,6 @@ class WorldConfig:
     drop_probability: float = 0.002  # a cutting slipping from closed jaws during the transfer
     nudge_probability: float = 0.0  # a cutting pushed aside by the closing jaws, which then hold nothing
     nudge: tuple[float, float] = (0.004, 0.010)  # m across the stem, the push's range
-    # s from the gripper's valve opening to the jaws meeting (MHZ2-16 at 0.5 MPa): they close on the stem where
-    # it lies then, and the closed sensor reads only once they have stopped
-    jaw_close_s: float = 0.10
     end_x: float = 0.45  # cuttings past this fall off the belt's end
     # s: with the belt stopped (speed 0), a person lays the next cutting in the pick zone this long after the
     # arm took the last one
