@@ -18,3 +18,16 @@ def arm(cfg) -> ArmModel:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(autouse=True)
+def _root_logging_restored():
+    """A command run in-process (serve, run) sets up logging on the stdout pytest captured for that test; the
+    handlers it leaves would write to a closed file from the threads of later tests."""
+    import logging
+
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    root.handlers[:] = handlers
+    root.setLevel(level)
