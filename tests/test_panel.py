@@ -83,6 +83,7 @@ def test_every_command_follows_the_rules_of_ctl_and_says_why_it_refuses(served):
         assert (await client.get("/static/panel.js")).status == 200
         st = await (await client.get("/api/status")).json()
         assert st["state"] == "idle" and st["tray"]["map"] == ["empty"] * 32 and st["tray"]["cols"] == 8
+        assert st["allowed"] == ["start", "tray-replaced"]  # what the buttons may offer, by the service's rules
 
         async def cmd(name: str, csrf: str | None) -> tuple[int, dict]:
             r = await client.post(f"/api/command/{name}", headers={"X-CSRF-Token": csrf} if csrf else {})

@@ -75,7 +75,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     args = p.parse_args(argv)
     if args.frames < 5 or args.blocks < 2:
         p.error("--frames ≥ 5 and --blocks ≥ 2")
-    from app.panel.camera import CameraView
+    from app.panel.camera import CameraView, projector
     from app.panel.server import PanelServer
     from app.panel.settings import PanelSettings
     from app.usage import open_detector
@@ -88,9 +88,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     for f in frames[:3]:  # warm-up
         pipe.process(f)
     settings = PanelSettings(port=0)
-    T_camera_base = np.linalg.inv(T)
-    view = CameraView(settings.camera_fps,
-                      lambda pts: cam.project(pts @ T_camera_base[:3, :3].T + T_camera_base[:3, 3]))
+    view = CameraView(settings.camera_fps, projector(cam, T))
     status = {"ok": True, "status": {"state": "running"}}
     server = PanelServer(lambda req: status, settings, view)
     server.start()

@@ -19,15 +19,17 @@ PETIOLE, STEM_END = (255, 200, 0), (0, 170, 255)  # BGR
 TRACK, TARGET = (80, 220, 80), (40, 40, 255)
 
 
+def projector(camera: Any, T_base_camera: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """Base-frame points (N, 3) → the colour camera's pixels (N, 2): `camera` its intrinsics
+    (app.calibration.CameraInfo), T_base_camera the hand–eye calibration."""
+    T_camera_base = np.linalg.inv(T_base_camera)
+    return lambda points: camera.project(points @ T_camera_base[:3, :3].T + T_camera_base[:3, 3])
+
+
 def attach(cell: Any, camera: Any, fps: float, overlay: Callable[[], dict[str, Any]]) -> CameraView:
     """A view tapped off the assembled cell's pipeline (app.cell.assembly.Cell), the tracks drawn through its
     calibration: `camera` the colour camera's intrinsics (app.calibration.CameraInfo)."""
-    T_camera_base = np.linalg.inv(cell.calib.T_base_camera)
-
-    def to_pixels(points: np.ndarray) -> np.ndarray:
-        return camera.project(points @ T_camera_base[:3, :3].T + T_camera_base[:3, 3])
-
-    view = CameraView(fps, to_pixels, overlay)
+    view = CameraView(fps, projector(camera, cell.calib.T_base_camera), overlay)
     cell.pipeline.tap = view.offer
     view.detach = lambda: setattr(cell.pipeline, "tap", None)
     return view

@@ -298,10 +298,6 @@ def _panel(cell, service, ps, camera):
     view = attach(cell.cell, camera, ps.camera_fps, lambda: service._snapshot)
     try:
         panel = PanelServer(service.handle, ps, view, inherited_socket())
-    except BaseException:
-        view.close()
-        raise
-    try:
         panel.start()
     except BaseException:
         view.close()

@@ -196,52 +196,57 @@ class Service:
                 self._publish()
                 taken.set()
 
-    def _command(self, cmd: str) -> dict[str, Any]:
+    def _refusal(self, cmd: str) -> str | None:
+        """Why the cell would refuse `cmd` now, or None where it would take it: the one rule of each command,
+        for ctl, the panel and the status's `allowed` alike."""
         c, st = self.cell.cycle, self.loop.status
-        if self._stop_phase is not None:
-            return {"ok": False, "error": f"{cmd}: the service is stopping"}
-        refuse = None
         if cmd == "start":
             if c.state == FAULT or st.fault is not None:
-                refuse = f"the cell is faulted ({st.fault or 'see status'}); reset first"
-            elif c.state != IDLE:
-                refuse = f"the cell is {c.state}; start applies when idle"
-            else:
-                c.start(self.cell.t)
+                return f"the cell is faulted ({st.fault or 'see status'}); reset first"
+            if c.state != IDLE:
+                return f"the cell is {c.state}; start applies when idle"
         elif cmd == "pause":
             if c.state != RUNNING:
-                refuse = f"the cell is {c.state}; pause applies when running"
-            else:
-                c.pause()
+                return f"the cell is {c.state}; pause applies when running"
         elif cmd == "resume":
             if c.state != PAUSED:
-                refuse = f"the cell is {c.state}; resume applies when paused"
-            else:
-                c.resume()
+                return f"the cell is {c.state}; resume applies when paused"
         elif cmd == "stop":
             if c.state not in (RUNNING, PAUSED, HOMING):
-                refuse = f"the cell is {c.state}; nothing to stop"
-            else:
-                c.stop()
+                return f"the cell is {c.state}; nothing to stop"
         elif cmd == "reset":
             if c.state != FAULT and st.fault is None:
-                refuse = f"the cell is {c.state}; reset applies after a fault"
-            else:
-                log.info("operator: reset of %s", st.fault)
-                self.loop.reset()
-                self._reset_pending = True
+                return f"the cell is {c.state}; reset applies after a fault"
         elif cmd == "tray-replaced":
-            at_rest = c.phase in AT_REST and (c.state in (IDLE, FAULT, PAUSED) or c.book.full)
-            if not at_rest:
-                refuse = (f"the cell is paused mid-cutting ({c.phase}); it pauses between cuttings: wait until it "
-                          "has finished this one, then replace the tray" if c.state == PAUSED else
-                          f"the cell is {c.state} ({c.phase}); pause it first, then replace the tray")
-            else:
-                c.tray_replaced()
+            if not (c.phase in AT_REST and (c.state in (IDLE, FAULT, PAUSED) or c.book.full)):
+                return (f"the cell is paused mid-cutting ({c.phase}); it pauses between cuttings: wait until it "
+                        "has finished this one, then replace the tray" if c.state == PAUSED else
+                        f"the cell is {c.state} ({c.phase}); pause it first, then replace the tray")
+        return None
+
+    def _command(self, cmd: str) -> dict[str, Any]:
+        c = self.cell.cycle
+        if self._stop_phase is not None:
+            return {"ok": False, "error": f"{cmd}: the service is stopping"}
+        refuse = self._refusal(cmd)
         if refuse is not None:
             log.info("operator: %s refused: %s", cmd, refuse)
             self._event("refused", f"{cmd} refused: {refuse}")
             return {"ok": False, "error": f"{cmd}: {refuse}"}
+        if cmd == "start":
+            c.start(self.cell.t)
+        elif cmd == "pause":
+            c.pause()
+        elif cmd == "resume":
+            c.resume()
+        elif cmd == "stop":
+            c.stop()
+        elif cmd == "reset":
+            log.info("operator: reset of %s", self.loop.status.fault)
+            self.loop.reset()
+            self._reset_pending = True
+        elif cmd == "tray-replaced":
+            c.tray_replaced()
         log.info("operator: %s", cmd)
         self._event("operator", cmd)
         return {"ok": True, "state": c.state}
@@ -311,7 +316,8 @@ class Service:
         """What the operator's view derives from the cycle, recomputed when a cutting ends or a fault changes,
         else at most every DERIVED_S: the loop's step must not pay for it 250 times a second."""
         now = time.monotonic()
-        key = (len(c.records), len(c.rejected), self._tray_from, c.phase, c.next_target, st.fault is None)
+        key = (len(c.records), len(c.rejected), self._tray_from, c.state, c.phase, c.next_target, st.fault is None,
+               c.book.full, self._stop_phase)
         if key == self._derived_key and now - self._derived_at < DERIVED_S:
             return self._derived_cache
         tracks = c.tracker.tracks() if c.tracker is not None else []
@@ -319,6 +325,9 @@ class Service:
         self._derived_key, self._derived_at = key, now
         self._derived_cache = {
             "fault_advice": operator.fault_advice(st.fault, self._nodes),
+            # The commands the cell would take now (the panel enables its buttons by them).
+            "allowed": [] if self._stop_phase is not None else
+                       [k for k in COMMANDS if k != "status" and self._refusal(k) is None],
             # The cutting in the jaws (or on its way to them), the next target, what the tracker holds.
             "hand": None if cur is None else {"track": cur.track, "cell": cur.cell},
             "target_track": c.next_target,

@@ -1,18 +1,7 @@
 // The operator's panel: renders the cell's status as the service pushes it; buttons send the ctl commands.
 "use strict";
-const AT_REST = ["none", "wait", "released"];
 let csrf = null, loginRequired = false, loggedIn = false, last = null;
 const $ = (id) => document.getElementById(id);
-
-function allowed(s) {
-  const faulted = s.state === "fault" || (s.control && s.control.fault);
-  const atRest = AT_REST.includes(s.phase) &&
-    (["idle", "fault", "paused"].includes(s.state) || s.tray.empty === 0);
-  return {
-    "start": s.state === "idle" && !faulted, "pause": s.state === "running", "resume": s.state === "paused",
-    "stop": ["running", "paused", "homing"].includes(s.state), "reset": !!faulted, "tray-replaced": atRest,
-  };
-}
 
 function render(s) {
   last = s;
@@ -24,9 +13,9 @@ function render(s) {
   const f = $("fault");
   f.hidden = !s.fault_advice;
   f.textContent = s.fault_advice || "";
-  const ok = allowed(s);
+  const ok = new Set(s.allowed || []);  // the service's own rules, as it would apply them now
   for (const b of document.querySelectorAll("#buttons button")) {
-    b.disabled = !ok[b.dataset.cmd] || s.stopping || (loginRequired && !loggedIn);
+    b.disabled = !ok.has(b.dataset.cmd) || (loginRequired && !loggedIn);
   }
   renderTray(s.tray);
   $("hand").textContent = s.hand ? `in hand: cutting ${s.hand.track} → cell ${s.hand.cell + 1}` :
