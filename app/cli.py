@@ -181,6 +181,28 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return mod.main(args.rest, config_path=args.config)
 
 
+def _variety(args: argparse.Namespace):
+    """The twin's cuttings as --leaf-rgb and --stem-scale ask: the paper's without them."""
+    from app.sim.cuttings import Variety
+
+    rgb = Variety.leaf_rgb
+    if args.leaf_rgb:
+        try:
+            rgb = tuple(float(v) for v in args.leaf_rgb.split(","))
+        except ValueError:
+            raise UsageError(f"app {args.cmd}: --leaf-rgb: three numbers R,G,B, not {args.leaf_rgb!r}") from None
+    try:
+        return Variety(leaf_rgb=rgb, stem_scale=args.stem_scale)
+    except ValueError as e:
+        raise UsageError(f"app {args.cmd}: {e}") from None
+
+
+def _variety_args(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--leaf-rgb", metavar="R,G,B", help="the twin's leaf colour (default the paper's 88,128,108)")
+    s.add_argument("--stem-scale", type=_finite, default=1.0, metavar="K",
+                   help="the twin's stem thickness, times the paper's (0.5–2)")
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -188,6 +210,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     if args.n < 1:
         raise UsageError("app sim dataset: --n must be at least 1")
+    variety = _variety(args)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"app sim dataset: --out {out} is a file; name a folder (it is made)")
@@ -197,7 +220,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UsageError(f"app sim dataset: cannot make {out}: {e.strerror}") from None
-    summary = dataset.write(out, args.n, args.seed, load_config(args.config), args.disordered)
+    summary = dataset.write(out, args.n, args.seed, load_config(args.config), args.disordered,
+                            variety=variety)
     print(json.dumps({"out": str(out), **summary}))
     return 0
 
@@ -231,8 +255,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     if args.report:  # before the run, not after it
         _writable(args.report, "app run: --report")
+    variety = _variety(args)
     detector = open_detector(args.weights)
-    sc = sim_cell.SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered)
+    if args.time_limit is not None and args.time_limit <= 0:
+        raise UsageError("app run: --time-limit must be positive")
+    sc = sim_cell.SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered, variety=variety,
+                            **({"time_limit": args.time_limit} if args.time_limit is not None else {}))
     sink = _recording(lambda: record_commands.run_sink(cfg, args.record, args.weights or str(DEFAULT_WEIGHTS)))
     try:
         rep = sim_cell.run(cfg, detector, sc, Path(args.workdir), sink=sink, calib=calib)
@@ -263,7 +291,18 @@ def _recording(call):
 
 def cmd_record(args: argparse.Namespace) -> int:
     from app.record import commands
+    from app.record.export import ExportError
 
+    try:
+        if args.record_cmd == "export":
+            return _recording(lambda: commands.export(args.files, args.out, args.select, args.labels, args.weights,
+                                                      args.max))
+        if args.record_cmd == "import-labels":
+            return commands.import_labels(args.archive, args.into)
+    except ExportError as e:
+        raise UsageError(f"app record {args.record_cmd}: {e}") from None
+    except OSError as e:
+        raise UsageError(f"app record {args.record_cmd}: {e.filename or ''}: {e.strerror or e}") from None
     return _recording(lambda: commands.info(args.file, args.json))
 
 
@@ -327,6 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--n", type=int, required=True)
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--disordered", action="store_true", help="cuttings at any yaw, touching or overlapping")
+    _variety_args(d)
     s.set_defaults(func=cmd_sim)
 
     s = sub.add_parser("run", help="run the cell (the simulated cell where no hardware is configured)")
@@ -338,6 +378,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--weights", help=f"detector weights (default {DEFAULT_WEIGHTS})")
     s.add_argument("--workdir", default="out/sim", help="tray book and other state of the simulated cell")
     s.add_argument("--record", metavar="FILE.mcap", help="record to this file (default: [recording] directory)")
+    s.add_argument("--time-limit", type=_finite, metavar="S",
+                   help="simulated seconds at most (default 600; the run ends then, whatever was handled)")
+    _variety_args(s)
     s.set_defaults(func=cmd_run)
 
     from app.service import commands as service_commands
@@ -349,6 +392,18 @@ def build_parser() -> argparse.ArgumentParser:
     i = rs.add_parser("info", help="topics, counts, time span, whether the file was closed cleanly")
     i.add_argument("file")
     i.add_argument("--json", action="store_true")
+    e = rs.add_parser("export", help="frames to label: a YOLO data set, pre-labelled, and a CVAT archive")
+    e.add_argument("files", nargs="+", metavar="FILE.mcap")
+    e.add_argument("--out", required=True, metavar="DIR", help="a new folder for the data set")
+    e.add_argument("--select", default="uncertain", metavar="all|uncertain|missed|every:N",
+                   help="which frames (default uncertain; near-identical ones are dropped)")
+    e.add_argument("--labels", choices=("detector", "truth"), default="detector",
+                   help="starting labels: the detector's boxes, or the twin's truth (simulated cell only)")
+    e.add_argument("--weights", help="label with these weights' detections (default: those recorded)")
+    e.add_argument("--max", type=int, metavar="N", help="at most N frames, spread over the run")
+    i = rs.add_parser("import-labels", help="labels corrected in CVAT (YOLO 1.1 zip) into an exported folder")
+    i.add_argument("archive", metavar="CVAT.zip")
+    i.add_argument("--into", required=True, metavar="DIR", help="the export's folder, or a new one")
     s.set_defaults(func=cmd_record)
 
     s = sub.add_parser("replay", help="a recording's frames through the detector, localiser, tracker and "

@@ -4,6 +4,7 @@
   python -m models export detector.pt --onnx detector.onnx [--opset 17]
   python -m models train --data data.yaml [--img 320] [--epochs 30] [--weights init.pt] [--resume]
   python -m models val [--weights W] --data data.yaml [--json] [--plot pr.png]
+  python -m models compare --data data.yaml --weights A.pt B.pt [--json]   (exit 1: B worse than A)
 
 Bad input gives one line on stderr and exit code 2.
 """
@@ -33,8 +34,9 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("import", help="a yolov5 train.py checkpoint (.pt) → our weights file")
     s.add_argument("src")
     s.add_argument("out")
-    s.add_argument("--input-shape", nargs=2, type=int, metavar=("H", "W"), default=processing.DEFAULT_INPUT_HW,
-                   help=f"the letterbox input every backend will use (default {processing.DEFAULT_INPUT_HW})")
+    s.add_argument("--input-shape", nargs=2, type=int, metavar=("H", "W"),
+                   help="the letterbox input every backend will use (default: the camera's frame fitted to the "
+                        f"checkpoint's training size, {processing.DEFAULT_INPUT_HW} for 640)")
     s = sub.add_parser("export", help="our weights file → ONNX (decode included, fixed input shape)")
     s.add_argument("weights")
     s.add_argument("--onnx", required=True, metavar="OUT.onnx")
@@ -44,12 +46,12 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in ("train", "val"):
-        from models import train, val
+    if argv and argv[0] in ("train", "val", "compare"):
+        from models import compare, train, val
         from models.data import DatasetError
 
         try:
-            return (train.main if argv[0] == "train" else val.main)(argv[1:])
+            return {"train": train.main, "val": val.main, "compare": compare.main}[argv[0]](argv[1:])
         except (DatasetError, ValueError) as e:  # WeightsError is a ValueError
             print(f"models {argv[0]}: {str(e).splitlines()[0]}", file=sys.stderr)
             return 2
@@ -59,8 +61,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
         if args.cmd == "import":
-            model, names = import_checkpoint(args.src)
-            meta = weights.meta_of(model, names, tuple(args.input_shape), f"yolov5 checkpoint {args.src}")
+            model, names, imgsz = import_checkpoint(args.src)
+            input_hw = tuple(args.input_shape) if args.input_shape else \
+                processing.DEFAULT_INPUT_HW if imgsz is None else processing.fit_shape(processing.CAMERA_WH, imgsz)
+            if input_hw != processing.DEFAULT_INPUT_HW:
+                how = "as asked" if args.input_shape else f"from the checkpoint's training size {imgsz}"
+                print(f"models import: warning: input {input_hw[1]}×{input_hw[0]} (w×h, {how}) is not the camera's "
+                      f"letterbox {processing.DEFAULT_INPUT_HW[1]}×{processing.DEFAULT_INPUT_HW[0]}: the frames "
+                      "are scaled otherwise than the weights were trained and checked at; --input-shape "
+                      f"{processing.DEFAULT_INPUT_HW[0]} {processing.DEFAULT_INPUT_HW[1]} sets it", file=sys.stderr)
+            meta = weights.meta_of(model, names, input_hw, f"yolov5 checkpoint {args.src}")
             weights.save(args.out, model, meta)
             print(f"{args.out}: {model.nc} classes {names}, input {meta.input_hw[1]}×{meta.input_hw[0]} (w×h)")
         else:

@@ -37,7 +37,8 @@ def fit_shape(frame_wh: tuple[int, int], long_side: int = 640, stride: int = 32)
     return math.ceil(h * r / stride) * stride, math.ceil(w * r / stride) * stride
 
 
-DEFAULT_INPUT_HW = fit_shape((1280, 1024))
+CAMERA_WH = (1280, 1024)  # the LeTMC-520's colour frame
+DEFAULT_INPUT_HW = fit_shape(CAMERA_WH)
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,7 @@ from models.data import Augment, DatasetError, TrainSet, read_spec, scan
 from models.loss import YoloLoss
 from models.processing import DEFAULT_INPUT_HW
 from models.yolo import DetectionModel
-from models.yolov5s import yolov5s
+from models.yolov5s import CLASS_NAMES, yolov5s
 
 
 @dataclass(frozen=True)
@@ -143,14 +143,17 @@ def train(cfg: TrainConfig, resume: bool = False, log=sys.stderr, stop_after: in
         blob = torch.load(ckpt_path, map_location="cpu", weights_only=True)
         cfg = TrainConfig(**json.loads(blob["config"]))
     spec = read_spec(cfg.data)
+    if spec.names != CLASS_NAMES:
+        raise DatasetError(f"{cfg.data}: classes {spec.names}; the cell's detector takes {CLASS_NAMES} in that order "
+                           "(it reads class 0 as the petiole): name them so in data.yaml, with the label ids to match")
     train_items = scan(spec.train, len(spec.names))
     val_items = scan(spec.val, len(spec.names))
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(cfg.seed)
     if cfg.init:
-        model, _ = weights.load(cfg.init)
-        if model.nc != len(spec.names):
-            raise ValueError(f"{cfg.init}: {model.nc} classes, the data set has {len(spec.names)}")
+        model, meta_init = weights.load(cfg.init)
+        if meta_init.names != spec.names:
+            raise ValueError(f"{cfg.init}: classes {meta_init.names}, the data set has {spec.names}")
     else:
         model = DetectionModel(yolov5s(nc=len(spec.names)))
     model.to(device).train()

@@ -25,6 +25,7 @@ from typing import Any, ClassVar
 import torch
 
 from models.yolo import DetectionModel
+from models.yolov5s import CLASS_NAMES
 
 
 class CheckpointError(ValueError):
@@ -258,8 +259,21 @@ def _config(yaml: Any) -> dict[str, Any]:
     return cfg
 
 
-def import_checkpoint(path: str | Path) -> tuple[DetectionModel, list[str]]:
-    """Our model (eval, fp32, CPU) and its class names from a yolov5 train.py checkpoint; CheckpointError if refused.
+def _imgsz(opt: Any) -> int | None:
+    """The square side yolov5's train.py trained at (opt.imgsz; img_size before v5), where the checkpoint says."""
+    if not isinstance(opt, dict):
+        return None
+    v = opt.get("imgsz", opt.get("img_size"))
+    if isinstance(v, list) and v:
+        v = v[0]
+    return v if isinstance(v, int) and not isinstance(v, bool) and 32 <= v <= 4096 else None
+
+
+def import_checkpoint(path: str | Path, expect: list[str] | None = CLASS_NAMES) -> tuple[DetectionModel, list[str],
+                                                                                        int | None]:
+    """Our model (eval, fp32, CPU), its class names and the image size it was trained at (None where the
+    checkpoint does not say) from a yolov5 train.py checkpoint; CheckpointError if refused, also where its class
+    names are not `expect` in that order (the cell takes class 0 for the petiole).
 
     Like yolov5's attempt_load, the EMA weights are taken when the checkpoint has them, else 'model'.
     """
@@ -289,4 +303,7 @@ def import_checkpoint(path: str | Path) -> tuple[DetectionModel, list[str]]:
         raise CheckpointError(f"{path}: {e}") from None
     except (ValueError, RuntimeError, TypeError, KeyError, IndexError, AttributeError) as e:
         raise CheckpointError(f"{path}: does not fit a yolov5 v6.0+ model ({str(e).splitlines()[0]})") from None
-    return model.eval(), names
+    if expect is not None and names != list(expect):
+        raise CheckpointError(f"{path}: classes {names}; the cell's detector takes {list(expect)} in that order (it "
+                              "reads class 0 as the petiole): train with data.yaml names in that order")
+    return model.eval(), names, _imgsz(ckpt.get("opt"))

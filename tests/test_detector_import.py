@@ -63,10 +63,10 @@ def _trained(seed: int) -> DetectionModel:
     return m.eval()
 
 
-def _save_yolov5_ckpt(path: Path, model: DetectionModel, ema: DetectionModel | None = None) -> None:
+def _save_yolov5_ckpt(path: Path, model: DetectionModel, ema: DetectionModel | None = None, imgsz: int = 640) -> None:
     torch.save({"epoch": -1, "best_fitness": np.array([0.61]), "model": model.half(),
                 "ema": ema.half() if ema is not None else None, "updates": None, "optimizer": None,
-                "opt": {"imgsz": 640, "save_dir": Path("runs/train/exp")}, "git": {"tag": "v7.0"},
+                "opt": {"imgsz": imgsz, "save_dir": Path("runs/train/exp")}, "git": {"tag": "v7.0"},
                 "date": "2024-05-01T12:00:00"}, path)
 
 
@@ -83,8 +83,8 @@ def test_yolov5_checkpoint_imports_with_the_same_outputs(tmp_path, monkeypatch, 
         _save_yolov5_ckpt(path, _as_yolov5(copy.deepcopy(src), mp, top))
     # The source as the checkpoint holds it: fp16 weights, compared in fp32.
     expected = _outputs(copy.deepcopy(src).half())
-    imported, names = import_checkpoint(path)
-    assert names == ["petiole", "stem_end"]
+    imported, names, imgsz = import_checkpoint(path)
+    assert names == ["petiole", "stem_end"] and imgsz == 640
     assert type(imported) is DetectionModel and not imported.training
     assert all(p.dtype == torch.float32 for p in imported.parameters())
     torch.testing.assert_close(_outputs(imported), expected, rtol=0, atol=1e-5)
@@ -94,7 +94,7 @@ def test_ema_weights_are_preferred(tmp_path, monkeypatch):
     path = tmp_path / "last.pt"
     with monkeypatch.context() as mp:
         _save_yolov5_ckpt(path, _as_yolov5(_trained(1), mp), ema=_as_yolov5(_trained(2), mp))
-    imported, _ = import_checkpoint(path)
+    imported, _, _ = import_checkpoint(path)
     torch.testing.assert_close(_outputs(imported), _outputs(_trained(2).half()), rtol=0, atol=1e-5)
 
 
@@ -156,6 +156,34 @@ def test_cli_import_then_export(tmp_path, monkeypatch, capsys):
     assert cli.main(["export", str(out), "--onnx", str(onnx_path)]) == 0
     assert onnx_path.stat().st_size > 1_000_000
     capsys.readouterr()
+
+
+@pytest.mark.parametrize("names", [{0: "stem_end", 1: "petiole"}, {0: "petiole", 1: "stem_end", 2: "flower"}])
+def test_a_checkpoint_whose_classes_are_not_the_detectors_is_refused(names, tmp_path, monkeypatch, capsys):
+    path = tmp_path / "best.pt"
+    with monkeypatch.context() as mp:
+        model = _as_yolov5(DetectionModel(yolov5s(len(names))), mp)
+        model.names = names
+        _save_yolov5_ckpt(path, model)
+    assert cli.main(["import", str(path), str(tmp_path / "detector.pt")]) == 2
+    err = capsys.readouterr().err
+    assert str(list(names.values())) in err and "in that order" in err and err.count("\n") == 1
+    assert not (tmp_path / "detector.pt").exists()
+
+
+def test_the_checkpoints_training_size_is_the_default_input_shape(tmp_path, monkeypatch, capsys):
+    path = tmp_path / "best.pt"
+    with monkeypatch.context() as mp:
+        _save_yolov5_ckpt(path, _as_yolov5(_trained(1), mp), imgsz=320)
+    out = tmp_path / "detector.pt"
+    assert cli.main(["import", str(path), str(out)]) == 0
+    assert weights.load(out)[1].input_hw == (256, 320)  # the 1280×1024 frame fitted to 320
+    err = capsys.readouterr().err
+    assert "warning" in err and "320×256" in err and "640×512" in err
+    with monkeypatch.context() as mp:
+        _save_yolov5_ckpt(path, _as_yolov5(_trained(1), mp), imgsz=640)
+    assert cli.main(["import", str(path), str(out)]) == 0
+    assert weights.load(out)[1].input_hw == (512, 640) and "warning" not in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -19,6 +19,39 @@ def info(path: str, as_json: bool) -> int:
     return 0 if d["closed_cleanly"] else 1
 
 
+def export(files: list[str], out: str, select: str, labels: str, weights: str | None, most: int | None) -> int:
+    from app.record import export as ex
+    from app.usage import open_detector
+
+    detector, names = None, None
+    if weights:
+        from models import weights as w
+
+        detector = open_detector(weights)
+        names = w.load(weights)[1].names
+    if names is None:
+        from models.yolov5s import CLASS_NAMES
+
+        names = CLASS_NAMES
+    rep = ex.export(files, Path(out), ex.Selection.parse(select), labels, detector, names, most,
+                    progress=lambda line: print(line, file=sys.stderr))
+    images, files = reader.counted(rep["images"], "image"), reader.counted(rep["recordings"], "recording")
+    print(f"{rep['out']}: {images} from {files} "
+          f"(train {rep['train']}, val {rep['val']}), labels from the {rep['labels']}; sources.csv says where each "
+          "came from, cvat.zip is for CVAT (import as 'YOLO 1.1')")
+    return 0
+
+
+def import_labels(archive: str, into: str) -> int:
+    from app.record import labels
+    from models.yolov5s import CLASS_NAMES
+
+    rep = labels.import_labels(Path(archive), Path(into), list(CLASS_NAMES))
+    left = f", {rep['not_in_archive']} image(s) not in the archive left as they were" if rep["not_in_archive"] else ""
+    print(f"{rep['into']}: {rep['changed']} label file(s) written, {rep['unchanged']} unchanged{left}")
+    return 0
+
+
 def replay(path: str, detector, weights: str, report_path: str | None, fast: bool, grading=None) -> int:
     from app.files import OutputError, check_writable, write_atomic
     from app.record import replay as rp

@@ -173,6 +173,9 @@ class Recorder:
     def state(self, stamp: float, state: str, detail: str = "") -> None:
         self._put(("state", stamp, state, detail))
 
+    def truth(self, stamp: float, seq: int, truths: list) -> None:
+        self._put(("truth", stamp, seq, list(truths)))
+
     def close(self) -> None:
         """Write what is queued, the counts and the index; idempotent."""
         with self._cond:
@@ -361,6 +364,10 @@ class Recorder:
         elif kind == "state":
             _, _, st, detail = e
             self._write(topics.LOG, stamp, topics.log(stamp, st, detail))
+        elif kind == "truth":
+            _, _, seq, truths = e
+            self._write(topics.TRUTH, stamp, {"stamp": stamp, "seq": seq,
+                                              "cuttings": [topics.truth_dict(t) for t in truths]}, seq)
 
     def _stats(self) -> None:
         counts = (self.frames_written, self.frames_dropped, self.joints_dropped)

@@ -36,6 +36,9 @@ class Sink(Protocol):
     def state(self, stamp: float, state: str, detail: str = "") -> None:
         """A change of the cell's state, or a fault (detail says why)."""
 
+    def truth(self, stamp: float, seq: int, truths: list) -> None:
+        """The twin's only: where its cuttings truly lie in frame `seq` (app.sim.render.Truth list)."""
+
     def close(self) -> None: ...
 
 
@@ -79,6 +82,9 @@ class NullSink:
         pass
 
     def state(self, stamp: float, state: str, detail: str = "") -> None:
+        pass
+
+    def truth(self, stamp: float, seq: int, truths: list) -> None:
         pass
 
     def close(self) -> None:

@@ -48,6 +48,7 @@ TARGET = "/cell/target"
 CUTTING = "/cell/cutting"
 LOG = "/cell/log"
 STATS = "/recorder/stats"
+TRUTH = "/sim/truth"  # the twin's only: where each cutting truly lies in a frame (a labeller's answer)
 
 CAMERA_FRAME, BASE_FRAME, TOOL_FRAME = "camera", "base", "tool"
 JOINT_NAMES = tuple(f"J{i}" for i in range(1, 7))
@@ -74,6 +75,11 @@ JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
     CUTTING: ("cuttage.CuttingRecord", {"type": "object", "properties": {
         "track": {"type": "integer"}, "cell": {"type": ["integer", "null"]}, "outcome": {"type": "string"},
         "target_xyz": _vec, "t_start": _num, "t_end": _num}}),
+    TRUTH: ("cuttage.TwinTruth", {"type": "object", "properties": {
+        "stamp": _num, "seq": {"type": "integer"},
+        "cuttings": {"type": "array", "items": {"type": "object", "properties": {
+            "ident": {"type": "integer"}, "petiole_px": _vec, "stem_end_px": _vec, "petiole_box": _vec,
+            "stem_end_box": _vec, "petiole_visible": _num}}}}}),
     STATS: ("cuttage.RecorderStats", {"type": "object", "properties": {
         "frames_written": {"type": "integer"}, "frames_dropped": {"type": "integer"},
         "joints_dropped": {"type": "integer"}}}),
@@ -174,6 +180,13 @@ def annotations(stamp: float, detections: list) -> ImageAnnotations:
 def detection_dict(d) -> dict[str, Any]:
     return {"cls": int(d.cls), "name": d.name, "conf": float(d.conf), "box": [float(v) for v in d.box],
             "grasp": [float(v) for v in d.grasp]}
+
+
+def truth_dict(t) -> dict[str, Any]:
+    """A twin's app.sim.render.Truth as /sim/truth writes it."""
+    return {"ident": int(t.ident), "petiole_px": list(t.petiole_px), "stem_end_px": list(t.stem_end_px),
+            "petiole_box": list(t.petiole_box), "stem_end_box": list(t.stem_end_box),
+            "petiole_visible": float(t.petiole_visible)}
 
 
 def _point(p) -> dict[str, Any]:

@@ -50,6 +50,14 @@ def fault_advice(fault: Fault | None, nodes: Sequence[int] = ()) -> str:
         text = ADVICE.get(fault.kind, "{why}: Reset; call service if it recurs").format(who=who, why=fault.message)
     return text[:1].upper() + text[1:]
 
+def depth_qualified(stem_length_sigma: float | None, cfg: CellConfig) -> bool:
+    """The cell's own judgement of a planted cutting's depth: the length it measured was certain enough (2σ) to
+    put the cut end inside the configured depth range."""
+    ins = cfg.insertion
+    margin = min(ins.depth - ins.depth_range[0], ins.depth_range[1] - ins.depth)
+    return stem_length_sigma is not None and math.isfinite(stem_length_sigma) and 2 * stem_length_sigma <= margin
+
+
 def figures(records: Sequence[CuttingRecord], rejected: int, cfg: CellConfig) -> dict:
     """Cuttings an hour, depth qualified, upright, missed and rejected over `records` (a tray's or a shift's).
     The hour's rate is over the work done: from the first cutting's start to the last one's end, so a pause
@@ -61,8 +69,7 @@ def figures(records: Sequence[CuttingRecord], rejected: int, cfg: CellConfig) ->
     last = {r.track: r for r in records}  # a miss gone for again and stuck is stuck
     planted = [r for r in last.values() if r.outcome == "planted"]
     ins = cfg.insertion
-    margin = min(ins.depth - ins.depth_range[0], ins.depth_range[1] - ins.depth)
-    depth_ok = [math.isfinite(r.stem_length_sigma) and 2 * r.stem_length_sigma <= margin for r in planted]
+    depth_ok = [depth_qualified(r.stem_length_sigma, cfg) for r in planted]
     upright = [ins.inclination_range[0] - 1e-6 <= r.inclination <= ins.inclination_range[1] + 1e-6 for r in planted]
     t0 = min((r.t_start for r in records), default=math.nan)
     t1 = max((r.t_end for r in planted), default=math.nan)

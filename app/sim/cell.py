@@ -72,6 +72,8 @@ class TwinRun:
         self.plant = TwinProcess(cfg, sc) if threaded else TwinPlant(cfg, sc)
         self.world = getattr(self.plant, "world", None)  # lockstep only: tests may change it as it runs
         self.camera = self.plant.source
+        if sink is not None and not threaded:  # the recording holds the truth of every frame, a labeller's answer
+            self.camera.truth_sink = sink
         try:
             if fresh:
                 fresh_book(workdir)

@@ -112,12 +112,32 @@ def _turn(poly: np.ndarray, about: np.ndarray, angle: float) -> np.ndarray:
     return about + (poly - about) @ np.array([[c, s], [-s, c]])
 
 
-def sample(rng: np.random.Generator, unfit: str = "") -> Cutting:
-    """One cutting with the paper's spread: height ~16 cm, stem section D 6.4 mm, d 4.8 mm; or an unfit one:
-    "short" or "long" between petiole and cut end, or "broken" between them (the lower piece turned)."""
+@dataclass(frozen=True)
+class Variety:
+    """What sets one variety's cuttings apart from the paper's: the leaves' mean colour (RGB 0–255) and the
+    stem's thickness as a multiple of the paper's. Another variety is what a cell's own photos teach the
+    detector (`python -m app record export`)."""
+
+    leaf_rgb: tuple[float, float, float] = (88.0, 128.0, 108.0)
+    stem_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if len(self.leaf_rgb) != 3 or not all(0.0 <= float(c) <= 255.0 for c in self.leaf_rgb):
+            raise ValueError(f"leaf colour: three values 0–255, not {self.leaf_rgb!r}")
+        if not 0.5 <= self.stem_scale <= 2.0:
+            raise ValueError(f"stem thickness: a multiple from 0.5 to 2 of the paper's, not {self.stem_scale!r}")
+
+
+PAPER = Variety()
+
+
+def sample(rng: np.random.Generator, unfit: str = "", variety: Variety = PAPER) -> Cutting:
+    """One cutting with the paper's spread: height ~16 cm, stem section D 6.4 mm, d 4.8 mm (times the variety's
+    stem_scale); or an unfit one: "short" or "long" between petiole and cut end, or "broken" between them (the
+    lower piece turned)."""
     length = float(np.clip(rng.normal(0.161, 0.009), 0.13, 0.19))
-    D = float(np.clip(rng.normal(0.006425, 0.0004), 0.0052, 0.0076))
-    d = float(np.clip(rng.normal(0.004799, 0.0003), 0.0040, 0.0058))
+    D = float(np.clip(rng.normal(0.006425, 0.0004), 0.0052, 0.0076)) * variety.stem_scale
+    d = float(np.clip(rng.normal(0.004799, 0.0003), 0.0040, 0.0058)) * variety.stem_scale
     petiole = float(np.clip(rng.normal(0.040, 0.003), 0.032, 0.048))
     if unfit == "short":
         petiole = float(rng.uniform(*SHORT))
@@ -125,7 +145,7 @@ def sample(rng: np.random.Generator, unfit: str = "") -> Cutting:
         petiole = float(rng.uniform(*LONG))
     elif unfit not in ("", "broken"):
         raise ValueError(f"unfit: 'short', 'long' or 'broken', not {unfit!r}")
-    green = np.array([88.0, 128.0, 108.0]) * rng.uniform(0.8, 1.2) + rng.normal(0, 6, 3)
+    green = np.array(variety.leaf_rgb, float) * rng.uniform(0.8, 1.2) + rng.normal(0, 6, 3)
     stem_rgb = tuple(np.clip(green * np.array([1.15, 1.18, 0.95]), 0, 255))
     parts: list[Part] = []
     # Roots: thin pale strands from the cut end, backwards.

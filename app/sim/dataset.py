@@ -18,7 +18,7 @@ import yaml
 
 from app import calibration
 from app.config import CellConfig
-from app.sim import render, scenes
+from app.sim import cuttings, render, scenes
 
 CLASSES = ("petiole", "stem_end")
 
@@ -36,8 +36,9 @@ def label_lines(truths: list[render.Truth], width: int, height: int) -> list[str
 
 def write(out: Path, n: int, seed: int, cfg: CellConfig, disordered: bool = False,
           camera: calibration.CameraInfo | None = None, handeye: calibration.HandEye | None = None,
-          progress: bool = True) -> dict:
-    """Render n frames into `out`; returns the summary also written as truth.json's header."""
+          progress: bool = True, variety: cuttings.Variety = cuttings.PAPER) -> dict:
+    """Render n frames of `variety`'s cuttings into `out`; returns the summary also written as truth.json's
+    header."""
     if n < 1:
         raise ValueError("n must be at least 1")
     camera = camera or calibration.load_camera()
@@ -49,13 +50,14 @@ def write(out: Path, n: int, seed: int, cfg: CellConfig, disordered: bool = Fals
     view_x, view_y = (t + axis * (cfg.belt.height - t[2]) / axis[2])[:2]
     span = (0.6 * camera.width / camera.K[0, 0] * 0.85, 0.14 if not disordered else 0.30)
     n_val = max(1, n // 5) if n >= 2 else 0
-    truth: dict = {"classes": list(CLASSES), "seed": seed, "disordered": disordered, "images": {}}
+    truth: dict = {"classes": list(CLASSES), "seed": seed, "disordered": disordered, "variety": asdict(variety),
+                   "images": {}}
     for split in ("train", "val"):
         for sub in ("images", "labels", "depth"):
             (out / sub / split).mkdir(parents=True, exist_ok=True)
     for i in range(n):
         split = "val" if i >= n - n_val else "train"
-        placed = scenes.scene(rng, (float(view_x), float(view_y)), span, disordered)
+        placed = scenes.scene(rng, (float(view_x), float(view_y)), span, disordered, variety=variety)
         frame, truths = rend.render(placed, rng, belt_offset=float(rng.uniform(0, 1)),
                                     look=render.Look.random(rng))
         name = f"{i:06d}"

@@ -38,6 +38,7 @@ from app.kinematics.model import ArmModel
 from app.perception.frame import Frame
 from app.perception.source import CameraError
 from app.sim import child, render, truth
+from app.sim.cuttings import PAPER, Variety
 from app.sim.drives import SYNC_WATCHDOG, SimulatedDrives, pumped
 from app.sim.world import Held, World, WorldConfig
 
@@ -81,6 +82,8 @@ class SimConfig:
     # Share of the feed that is unfit (too short, too long, broken, crossed pairs: app.sim.world.UNFIT): the
     # cell's grading should leave them on the belt
     unfit: float = 0.1
+    # The cuttings' variety (leaf colour, stem thickness): the paper's, or another the detector was not trained on
+    variety: Variety = PAPER
 
 
 def twin_control(cfg: CellConfig, threaded: bool) -> ControlSettings:
@@ -130,6 +133,7 @@ class TwinCamera:
         self.camera: CameraInfo = renderer.cam
         self.period = 1.0 / frame_rate
         self.truths: list = []
+        self.truth_sink = None  # a Sink that records each frame's truth (/sim/truth), lockstep only
         self._seq = 0
         self._closed = threading.Event()
         self._next: float | None = None
@@ -147,6 +151,8 @@ class TwinCamera:
             placed = p.world.truth()
         frame, self.truths = self.renderer.render(placed, self.rng, stamp=stamp, seq=self._seq,
                                                   belt_offset=p.world.belt_pos)
+        if self.truth_sink is not None:
+            self.truth_sink.truth(stamp, self._seq, self.truths)
         self._seq += 1
         return frame
 
@@ -190,7 +196,7 @@ class TwinPlant:
         self.scale = self.control.bus.scale
         wc = WorldConfig(belt_speed=cfg.belt.speed, belt_ramp_s=cfg.belt.ramp_s, disordered=sc.disordered,
                          drop_probability=sc.drop_probability, nudge_probability=sc.nudge_probability,
-                         feed_gap=sc.feed_gap, unfit=sc.unfit)
+                         feed_gap=sc.feed_gap, unfit=sc.unfit, variety=sc.variety)
         self.world = World(cfg, wc, np.random.default_rng(sc.seed + 1))
         # The belt already carries cuttings up to just before the pick zone, as on a line that runs.
         self.world.prefill(cfg.belt.pick_x[0] - 0.02)

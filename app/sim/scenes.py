@@ -13,14 +13,14 @@ from app.sim.cuttings import Placed
 
 def scene(rng: np.random.Generator, centre: tuple[float, float], span: tuple[float, float],
           disordered: bool = False, count: int | None = None, first_ident: int = 0,
-          unfit: str = "") -> list[Placed]:
-    """Cuttings whose petioles fall inside the rectangle `centre` ± `span`/2 (x along the belt); `unfit`: each
-    of that kind (app.sim.cuttings.sample)."""
+          unfit: str = "", variety: cuttings.Variety = cuttings.PAPER) -> list[Placed]:
+    """Cuttings of `variety` whose petioles fall inside the rectangle `centre` ± `span`/2 (x along the belt);
+    `unfit`: each of that kind (app.sim.cuttings.sample)."""
     n = int(count if count is not None else rng.integers(1, 5 if not disordered else 6))
     out: list[Placed] = []
     cx, cy = centre
     for i in range(n):
-        c = cuttings.sample(rng, unfit)
+        c = cuttings.sample(rng, unfit, variety)
         if disordered:
             heading = float(rng.uniform(-math.pi, math.pi))
         else:

@@ -59,6 +59,7 @@ class WorldConfig:
     # Share of the feed that is unfit, drawn evenly among UNFIT: too short or too long between petiole and cut
     # end, broken between them, or a crossed pair (two laid across each other, their lower stems crossing).
     unfit: float = 0.0
+    variety: cuttings.Variety = cuttings.PAPER
 
 
 UNFIT = ("short", "long", "broken", "crossed")
@@ -160,7 +161,8 @@ class World:
         x = 0.5 * sum(self.cfg.belt.pick_x) if in_zone else wc.feed_x
         kind = UNFIT[int(self.rng.integers(len(UNFIT)))] if wc.unfit > 0 and self.rng.random() < wc.unfit else ""
         (p,) = scenes.scene(self.rng, (x, wc.belt_y), (0.01, 0.02 if not wc.disordered else 0.05),
-                            wc.disordered, count=1, first_ident=self.fed, unfit="" if kind == "crossed" else kind)
+                            wc.disordered, count=1, first_ident=self.fed, unfit="" if kind == "crossed" else kind,
+                            variety=wc.variety)
         laid = [Placed(p.cutting, p.x + behind, p.y, p.heading, p.lift, p.ident)]
         if kind == "crossed":
             laid.append(self._across(laid[0], self.fed + 1))
@@ -177,7 +179,7 @@ class World:
 
     def _across(self, a: Placed, ident: int) -> Placed:
         """A cutting laid over a's lower stem at a steep angle, its own lower stem crossing a's."""
-        c = cuttings.sample(self.rng)
+        c = cuttings.sample(self.rng, variety=self.wc.variety)
         heading = a.heading + float(self.rng.choice([-1.0, 1.0]) * self.rng.uniform(math.radians(40), math.radians(90)))
         at_a = float(self.rng.uniform(0.3, 0.7)) * a.cutting.petiole_u
         at_b = float(self.rng.uniform(0.3, 0.7)) * c.petiole_u

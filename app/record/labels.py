@@ -1,0 +1,146 @@
+"""`python -m app record import-labels CVAT.zip --into DIR`: labels corrected in CVAT back into the YOLO layout.
+
+The archive is CVAT's "YOLO 1.1" export (obj.names, obj_<subset>_data/NAME.txt, images optional). Its class
+names are matched to the detector's by name, so a CVAT project whose labels were made in another order still
+gives the detector's ids; a name the detector does not know is refused. Into an export's folder (one with a
+data.yaml) the labels replace those of the same images; into a new folder the archive's images and labels
+become the whole layout. Every label is checked before any file is written, and each file is replaced whole.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import zipfile
+from pathlib import Path, PurePosixPath
+
+from app.record.export import ExportError, check_out, finish
+
+SUBSETS = {"train": "train", "valid": "val"}  # CVAT's subset names → the layout's split folders
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
+
+
+def _lines(z: zipfile.ZipFile, member: str, ids: dict[int, int], nc: int) -> list[str]:
+    try:
+        text = z.read(member).decode("utf-8")
+    except UnicodeDecodeError:
+        raise ExportError(f"{member}: not UTF-8 text; a label file is lines 'class cx cy w h'") from None
+    out = []
+    for no, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        parts = line.split()
+        try:
+            if len(parts) != 5:
+                raise ValueError
+            cls, vals = int(parts[0]), [float(v) for v in parts[1:]]
+        except ValueError:
+            raise ExportError(f"{member}:{no}: expected 'class cx cy w h', got {line!r}") from None
+        if cls not in ids:
+            raise ExportError(f"{member}:{no}: class id {cls} is not in obj.names (0..{nc - 1})")
+        if not all(math.isfinite(v) and 0.0 <= v <= 1.0 for v in vals) or vals[2] <= 0 or vals[3] <= 0:
+            raise ExportError(f"{member}:{no}: box values must be normalised to (0, 1]: {line!r}")
+        out.append(f"{ids[cls]} {vals[0]:.6f} {vals[1]:.6f} {vals[2]:.6f} {vals[3]:.6f}")
+    return out
+
+
+def read_archive(path: Path, names: list[str]) -> dict[str, tuple[str, list[str], str | None]]:
+    """Per image stem: (split, label lines in the detector's ids, the image's member or None)."""
+    try:
+        z = zipfile.ZipFile(path)
+    except FileNotFoundError:
+        raise ExportError(f"{path}: no such file") from None
+    except (zipfile.BadZipFile, OSError) as e:
+        raise ExportError(f"{path}: not a zip archive ({e}); export the task from CVAT as 'YOLO 1.1'") from None
+    with z:
+        members = z.namelist()
+        if "obj.names" not in members:
+            raise ExportError(f"{path}: no obj.names: not CVAT's 'YOLO 1.1' format; export the task again as that")
+        theirs = [n.strip() for n in z.read("obj.names").decode("utf-8", "replace").splitlines() if n.strip()]
+        unknown = [n for n in theirs if n not in names]
+        if unknown:
+            raise ExportError(f"{path}: label {unknown[0]!r} is not one of the detector's classes "
+                              f"({', '.join(names)}); rename it in CVAT or delete its boxes")
+        ids = {i: names.index(n) for i, n in enumerate(theirs)}
+        found: dict[str, tuple[str, list[str], str | None]] = {}
+        images: dict[tuple[str, str], str] = {}
+        for m in members:
+            p = PurePosixPath(m)
+            if len(p.parts) != 2 or not p.parts[0].startswith("obj_") or not p.parts[0].endswith("_data"):
+                continue
+            sub = p.parts[0][4:-5]
+            if sub not in SUBSETS:
+                raise ExportError(f"{path}: subset {sub!r} ({m}); CVAT's YOLO subsets are train and valid")
+            if p.suffix.lower() in IMAGE_SUFFIXES:
+                images[(sub, p.stem)] = m
+            elif p.suffix == ".txt":
+                if p.stem in found:
+                    raise ExportError(f"{path}: {p.stem} is labelled twice ({m})")
+                found[p.stem] = (SUBSETS[sub], _lines(z, m, ids, len(theirs)), None)
+        for stem, (split, lines, _) in found.items():
+            sub = next(k for k, v in SUBSETS.items() if v == split)
+            found[stem] = (split, lines, images.get((sub, stem)))
+        if not found:
+            raise ExportError(f"{path}: no label files (obj_train_data/NAME.txt): nothing to import")
+    return found
+
+
+def _write(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def import_labels(archive: Path, into: Path, names: list[str]) -> dict:
+    """Labels of `archive` into the layout `into`; the counts (changed, unchanged, images left as they were)."""
+    found = read_archive(archive, names)
+    if (into / "data.yaml").is_file():
+        where: dict[str, Path] = {}
+        for split in ("train", "val"):
+            d = into / "images" / split
+            for p in sorted(d.iterdir()) if d.is_dir() else []:
+                if p.suffix.lower() in IMAGE_SUFFIXES:
+                    where[p.stem] = into / "labels" / split / f"{p.stem}.txt"
+        missing = [s for s in found if s not in where]
+        if missing:
+            raise ExportError(f"{archive}: {len(missing)} labelled image(s) not in {into}, {missing[0]} the first; "
+                              "import into the folder the images were exported to")
+        changed = unchanged = 0
+        for stem, (_, lines, _) in found.items():
+            text = "".join(f"{x}\n" for x in lines)
+            dst = where[stem]
+            if dst.is_file() and dst.read_text(encoding="utf-8") == text:
+                unchanged += 1
+                continue
+            _write(dst, text)
+            changed += 1
+        return {"into": str(into), "changed": changed, "unchanged": unchanged,
+                "not_in_archive": len(where) - len(found)}
+    check_out(into, "--into")
+    without = [s for s, (_, _, img) in found.items() if img is None]
+    if without:
+        raise ExportError(f"{archive}: no image for {without[0]} (and {len(without) - 1} more); a new folder needs "
+                          "the images: export from CVAT with 'Save images', or import into the export's folder")
+    into.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{into.name}.", dir=into.parent))
+    try:
+        import yaml
+
+        with zipfile.ZipFile(archive) as z:
+            for split in ("train", "val"):
+                (tmp / "images" / split).mkdir(parents=True)
+                (tmp / "labels" / split).mkdir(parents=True)
+            for stem, (split, lines, img) in found.items():
+                (tmp / "images" / split / PurePosixPath(img).name).write_bytes(z.read(img))
+                (tmp / "labels" / split / f"{stem}.txt").write_text("".join(f"{x}\n" for x in lines))
+        (tmp / "data.yaml").write_text(yaml.safe_dump({"path": ".", "train": "images/train", "val": "images/val",
+                                                        "nc": len(names), "names": list(names)}, sort_keys=False))
+        finish(tmp, into)
+    except BaseException:
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)  # this import's own temporary folder, nothing else
+        raise
+    return {"into": str(into), "changed": len(found), "unchanged": 0, "not_in_archive": 0}
