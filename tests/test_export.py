@@ -285,3 +285,62 @@ def test_a_variety_the_twin_cannot_make_is_one_line(argv, message, tmp_path, cap
     assert cli.main(["sim", "dataset", "--out", str(tmp_path / "d"), "--n", "1", *argv]) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
+
+
+def _track(ident, xy, misses, confirmed):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(ident=ident, stamp=0.0, xy=np.array(xy), velocity=np.zeros(2), yaw=0.0, yaw_sigma=0.1,
+                           cov=np.eye(4), hits=3, misses=misses, confirmed=confirmed, z=0.0, stem_length=0.04)
+
+
+def test_uncertain_takes_unsure_detections_missed_tracks_and_refused_cuttings(cfg, tmp_path):
+    from app.perception.detector import Detection
+    from app.sim import render, scenes
+
+    cam, he = calibration.load_camera(), calibration.load_handeye()
+    t, axis = he.T_base_camera[:3, 3], he.T_base_camera[:3, 2]
+    view = (t + axis * (cfg.belt.height - t[2]) / axis[2])[:2]
+    rend = render.Renderer(cam, he.T_base_camera, cfg.belt.height, seed=0)
+    rng = np.random.default_rng(5)
+    path = tmp_path / "line.mcap"
+    rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
+    box = (600.0, 500.0, 640.0, 540.0)
+    for k in range(6):  # six frames 0.5 s apart, each another scene
+        stamp = 0.5 * k
+        frame, _ = rend.render(scenes.scene(rng, tuple(view), (0.3, 0.14)), rng, stamp=stamp, seq=k,
+                               belt_offset=float(rng.uniform(0, 1)))
+        rec.frame(frame)
+        rec.detections(stamp, k, [Detection(0, "petiole", 0.3 if k == 1 else 0.9, box, (620.0, 520.0))])
+        tracks = [_track(7, view, 1 if k == 3 else 0, True)] + ([_track(9, view, 0, False)] if k == 4 else [])
+        rec.tracks(stamp, tracks)
+        time_left = 2.0
+        while rec._frames and time_left > 0:  # frames are dropped while the queue is full: wait for the disk
+            import time
+
+            time.sleep(0.05)
+            time_left -= 0.05
+    rec.cutting(2.5, {"track": 11, "outcome": "rejected", "reason": "short"})
+    rec.close()
+    out = tmp_path / "uncertain"
+    assert cli.main(["record", "export", str(path), "--out", str(out)]) == 0
+    rows = {int(r["seq"]): r for r in csv.DictReader((out / "sources.csv").open())}
+    assert sorted(rows) == [1, 3, 4, 5]
+    assert rows[1]["reasons"] == "unsure detection"
+    assert rows[3]["reasons"] == "graded out: short; track missed" and rows[3]["tracks"] == "7 11"
+    assert rows[4]["reasons"] == "graded out: short; track never confirmed"
+    assert rows[5]["outcome"] == "rejected"
+
+
+def test_export_with_other_weights_labels_with_their_boxes_and_max_spreads_the_frames(missed_run, tmp_path):
+    path, _ = missed_run
+    rec, again = tmp_path / "recorded", tmp_path / "rerun"
+    assert cli.main(["record", "export", str(path), "--out", str(rec), "--select", "all", "--max", "4"]) == 0
+    assert cli.main(["record", "export", str(path), "--out", str(again), "--select", "all", "--max", "4",
+                     "--weights", str(cli.DEFAULT_WEIGHTS)]) == 0
+    # The weights the cell ran with, on the lossless frames it recorded: the very boxes it recorded.
+    a, b = _tree(rec / "labels"), _tree(again / "labels")
+    common = set(a) & set(b)
+    assert len(common) >= 2 and all(a[k] == b[k] for k in common) and any(a[k] for k in common)
+    seqs = [int(r["seq"]) for r in csv.DictReader((rec / "sources.csv").open())]
+    assert len(seqs) == 4 and seqs[0] == 0 and seqs[-1] >= 3 * seqs[1]

@@ -46,9 +46,10 @@ from app.record.reader import Recording, RecordingError, counted
 CONF_BAND = (0.25, 0.6)  # a detection this confident is a guess worth a look
 AROUND_S = 1.0  # s of frames before an event (a verdict, a grasp, a choice) that show what it was based on
 MISS_AFTER_S = 0.4  # s of frames after a grasp that closed on nothing: where the cutting lay then
-THUMB = (80, 64)  # w, h of the thumbnails that find near-identical frames
-SAME = 3.0  # grey levels: a frame this close to the last one kept, once aligned, shows nothing new
-MAX_SHIFT = 0.25  # of the thumbnail's width: a larger shift is another scene
+THUMB = (160, 128)  # w, h of the thumbnails that find near-identical frames
+CHANGED = 25.0  # grey levels: a thumbnail pixel that differs this much, once aligned, shows something else
+SAME_SHARE = 0.001  # a frame with fewer such pixels than this share than the last one kept shows nothing new
+MAX_SHIFT = 0.25  # of the thumbnail's width or height: a larger shift is another scene
 VAL_EVERY = 5  # every 5th frame kept goes to val (8 : 2 as the synthetic set)
 LABELS = ("detector", "truth")
 
@@ -271,17 +272,18 @@ def _thumb(data: bytes) -> np.ndarray | None:
 
 
 def same_scene(a: np.ndarray, b: np.ndarray) -> bool:
-    """b shows what a showed, perhaps moved on the belt: aligned by phase correlation, the overlap differs by
-    less than SAME grey levels."""
+    """b shows what a showed, perhaps moved on the belt: aligned to a fraction of a pixel by phase correlation,
+    fewer than SAME_SHARE of the overlap's pixels differ by CHANGED or more. (A mean over the image would not do:
+    a few cuttings on a plain belt are a small share of it.)"""
     win = cv2.createHanningWindow(THUMB, cv2.CV_32F)
     (dx, dy), _ = cv2.phaseCorrelate(a, b, win)
     w, h = THUMB
     if abs(dx) > MAX_SHIFT * w or abs(dy) > MAX_SHIFT * h:
         return False
-    sx, sy = int(round(dx)), int(round(dy))
-    a_part = a[max(0, -sy): h - max(0, sy), max(0, -sx): w - max(0, sx)]
-    b_part = b[max(0, sy): h - max(0, -sy), max(0, sx): w - max(0, -sx)]
-    return a_part.size > 0 and float(np.mean(np.abs(a_part - b_part))) < SAME
+    moved = cv2.warpAffine(a, np.float32([[1, 0, dx], [0, 1, dy]]), THUMB, flags=cv2.INTER_LINEAR)
+    mx, my = int(abs(dx)) + 2, int(abs(dy)) + 2  # the border the shift left without pixels of a
+    diff = np.abs(moved - b)[my: h - my, mx: w - mx]
+    return bool(diff.size) and float((diff >= CHANGED).mean()) < SAME_SHARE
 
 
 def _colour(path: Path, wanted: set[int]):
@@ -406,6 +408,13 @@ def export(files: Sequence[str], out: Path, sel: Selection, labels: str = "detec
     for p in paths:
         ev = events[p] = read_events(p, want_truth=labels == "truth")
         got = choose(ev, sel)
+        if labels == "detector" and detector is None:  # a frame the detector never saw has no labels to start from
+            unseen = [s for s in got if s not in ev.detections]
+            for s in unseen:
+                del got[s]
+            if unseen:
+                say(f"{p.name}: {counted(len(unseen), 'frame')} without recorded detections left out (the last "
+                    "before a stop); --weights labels them")
         say(f"{p.name}: {counted(len(ev.frames), 'frame')}, {len(got)} chosen ({sel.kind})")
         if sel.kind in ("all", "every"):  # the frames asked for, as they are
             kept = sorted(got, key=lambda s: got[s].stamp)
