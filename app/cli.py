@@ -302,7 +302,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     except ExportError as e:
         raise UsageError(f"app record {args.record_cmd}: {e}") from None
     except OSError as e:
-        raise UsageError(f"app record {args.record_cmd}: {e.filename or ''}: {e.strerror or e}") from None
+        where = f"{e.filename}: " if e.filename else ""
+        raise UsageError(f"app record {args.record_cmd}: {where}{e.strerror or e}") from None
     return _recording(lambda: commands.info(args.file, args.json))
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from collections.abc import Sequence
 
 from models import weights
@@ -58,6 +59,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--margin-px", type=float, default=0.5, help="how much larger B's centre error may be (px)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
+    for name, v in (("--margin", args.margin), ("--margin-px", args.margin_px)):
+        if not math.isfinite(v) or v < 0:
+            p.error(f"{name} must be a number ≥ 0, got {v}")
     spec = read_spec(args.data)
     folders = {"val": spec.val, "train": spec.train, "all": spec.train + spec.val}[args.split]
     items = scan(folders, len(spec.names))

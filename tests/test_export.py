@@ -13,7 +13,7 @@ import pytest
 
 from app import calibration, cli, config
 from app.record import export, labels
-from app.record.recorder import for_cell
+from app.record.recorder import RecordingSettings, for_cell
 from app.sim import cell as sim_cell
 from models import compare
 from models.__main__ import main as models_main
@@ -107,9 +107,8 @@ def test_missed_finds_the_frames_of_every_recorded_miss(missed_run, tmp_path):
         assert mine, f"no frame of the miss of track {m.track}"
         assert all(m.t_grasp - export.AROUND_S - 1e-6 <= float(r["time_s"]) <= m.t_grasp + export.MISS_AFTER_S
                    for r in mine)
-    # the same cutting a frame later is dropped: fewer frames than the windows hold
-    window = int((export.AROUND_S + export.MISS_AFTER_S) * 5) + 1
-    assert len(rows) < window * len(misses)
+    # the same cutting a frame later is dropped: fewer frames than were chosen, their reasons kept
+    assert len(rows) < len(export.choose(export.read_events(path), export.Selection("missed")))
 
 
 def test_the_cvat_archive_imports_back_into_the_yolo_layout_unchanged(missed_run, tmp_path, capsys):
@@ -189,6 +188,41 @@ def test_an_export_never_writes_into_a_folder_with_files(missed_run, tmp_path, c
     assert "not empty" in capsys.readouterr().err and _tree(out) == {"notes.txt": b"a grower's"}
     assert cli.main(["record", "export", str(tmp_path / "none.mcap"), "--out", str(tmp_path / "x")]) == 2
     assert "none.mcap" in capsys.readouterr().err
+
+
+def test_labels_in_folders_below_the_subset_and_broken_members(missed_run, tmp_path, capsys):
+    path, _ = missed_run
+    out = tmp_path / "set"
+    assert cli.main(["record", "export", str(path), "--out", str(out), "--select", "every:6"]) == 0
+    src = zipfile.ZipFile(out / "cvat.zip")
+    nested = tmp_path / "nested.zip"
+    with zipfile.ZipFile(nested, "w") as z:
+        for n in src.namelist():
+            data = src.read(n)
+            if n.endswith(".txt") and "/" in n:
+                data = b""  # every box deleted, in a folder CVAT kept below the subset
+                n = n.replace("_data/", "_data/line/")
+            z.writestr(n, data)
+    written = labels.import_labels(nested, out, NAMES)["changed"]
+    assert written == sum(1 for f in (out / "labels").rglob("*.txt") if f.read_text() == "") > 0
+    evil = tmp_path / "evil.zip"
+    with zipfile.ZipFile(evil, "w") as z:
+        z.writestr("obj.names", "petiole\nstem_end\n")
+        z.writestr("obj_train_data/../../x.txt", "0 0.5 0.5 0.1 0.1\n")
+    capsys.readouterr()
+    assert cli.main(["record", "import-labels", str(evil), "--into", str(out)]) == 2
+    assert "outside the archive" in capsys.readouterr().err
+    broken = tmp_path / "broken.zip"
+    raw = bytearray((out / "cvat.zip").read_bytes())
+    info = next(i for i in src.infolist() if i.filename.endswith(".txt") and "/" in i.filename and i.file_size)
+    name_len, extra_len = (int.from_bytes(raw[info.header_offset + k: info.header_offset + k + 2], "little")
+                           for k in (26, 28))
+    at = info.header_offset + 30 + name_len + extra_len  # the label's first byte, stored: its checksum now fails
+    raw[at] ^= 1
+    broken.write_bytes(bytes(raw))
+    assert cli.main(["record", "import-labels", str(broken), "--into", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "cannot be read" in err and err.count("\n") == 1
 
 
 def test_an_archive_with_a_label_the_detector_lacks_is_refused(tmp_path, capsys):
@@ -304,7 +338,8 @@ def test_uncertain_takes_unsure_detections_missed_tracks_and_refused_cuttings(cf
     rend = render.Renderer(cam, he.T_base_camera, cfg.belt.height, seed=0)
     rng = np.random.default_rng(5)
     path = tmp_path / "line.mcap"
-    rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
+    rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE,
+                   RecordingSettings(frame_queue=16))
     box = (600.0, 500.0, 640.0, 540.0)
     for k in range(6):  # six frames 0.5 s apart, each another scene
         stamp = 0.5 * k
@@ -314,14 +349,9 @@ def test_uncertain_takes_unsure_detections_missed_tracks_and_refused_cuttings(cf
         rec.detections(stamp, k, [Detection(0, "petiole", 0.3 if k == 1 else 0.9, box, (620.0, 520.0))])
         tracks = [_track(7, view, 1 if k == 3 else 0, True)] + ([_track(9, view, 0, False)] if k == 4 else [])
         rec.tracks(stamp, tracks)
-        time_left = 2.0
-        while rec._frames and time_left > 0:  # frames are dropped while the queue is full: wait for the disk
-            import time
-
-            time.sleep(0.05)
-            time_left -= 0.05
     rec.cutting(2.5, {"track": 11, "outcome": "rejected", "reason": "short"})
     rec.close()
+    assert rec.frames_dropped == 0
     out = tmp_path / "uncertain"
     assert cli.main(["record", "export", str(path), "--out", str(out)]) == 0
     rows = {int(r["seq"]): r for r in csv.DictReader((out / "sources.csv").open())}
@@ -343,4 +373,5 @@ def test_export_with_other_weights_labels_with_their_boxes_and_max_spreads_the_f
     common = set(a) & set(b)
     assert len(common) >= 2 and all(a[k] == b[k] for k in common) and any(a[k] for k in common)
     seqs = [int(r["seq"]) for r in csv.DictReader((rec / "sources.csv").open())]
-    assert len(seqs) == 4 and seqs[0] == 0 and seqs[-1] >= 3 * seqs[1]
+    frames = sorted(export.read_events(path).detections)
+    assert seqs == [frames[int(i)] for i in np.linspace(0, len(frames) - 1, 4).round()]

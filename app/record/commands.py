@@ -22,17 +22,14 @@ def info(path: str, as_json: bool) -> int:
 def export(files: list[str], out: str, select: str, labels: str, weights: str | None, most: int | None) -> int:
     from app.record import export as ex
     from app.usage import open_detector
+    from models.yolov5s import CLASS_NAMES
 
-    detector, names = None, None
+    detector, names = None, list(CLASS_NAMES)
     if weights:
-        from models import weights as w
-
         detector = open_detector(weights)
-        names = w.load(weights)[1].names
-    if names is None:
-        from models.yolov5s import CLASS_NAMES
-
-        names = CLASS_NAMES
+        if list(detector.backend.names) != names:
+            raise ex.ExportError(f"{weights}: classes {list(detector.backend.names)}; the cell's detector takes "
+                                 f"{names} in that order, and training refuses others")
     rep = ex.export(files, Path(out), ex.Selection.parse(select), labels, detector, names, most,
                     progress=lambda line: print(line, file=sys.stderr))
     images, files = reader.counted(rep["images"], "image"), reader.counted(rep["recordings"], "recording")
@@ -46,7 +43,16 @@ def import_labels(archive: str, into: str) -> int:
     from app.record import labels
     from models.yolov5s import CLASS_NAMES
 
-    rep = labels.import_labels(Path(archive), Path(into), list(CLASS_NAMES))
+    names = list(CLASS_NAMES)
+    spec = Path(into) / "data.yaml"
+    if spec.is_file():  # the folder's own classes, which training will check against the detector's
+        from models.data import DatasetError, read_spec
+
+        try:
+            names = read_spec(spec).names
+        except DatasetError as e:
+            raise labels.ExportError(str(e)) from None
+    rep = labels.import_labels(Path(archive), Path(into), names)
     left = f", {rep['not_in_archive']} image(s) not in the archive left as they were" if rep["not_in_archive"] else ""
     print(f"{rep['into']}: {rep['changed']} label file(s) written, {rep['unchanged']} unchanged{left}")
     return 0

@@ -49,7 +49,8 @@ MISS_AFTER_S = 0.4  # s of frames after a grasp that closed on nothing: where th
 THUMB = (160, 128)  # w, h of the thumbnails that find near-identical frames
 CHANGED = 25.0  # grey levels: a thumbnail pixel that differs this much, once aligned, shows something else
 SAME_SHARE = 0.001  # a frame with fewer such pixels than this share than the last one kept shows nothing new
-MAX_SHIFT = 0.25  # of the thumbnail's width or height: a larger shift is another scene
+MAX_SHIFT = 0.1  # of the thumbnail's width or height: past it, what came into view unseen makes another scene
+KEEP = ("track missed", "track never confirmed")  # a frame the tracker disagreed on is never a duplicate
 VAL_EVERY = 5  # every 5th frame kept goes to val (8 : 2 as the synthetic set)
 LABELS = ("detector", "truth")
 
@@ -294,16 +295,24 @@ def _colour(path: Path, wanted: set[int]):
 
 
 def distinct(path: Path, chosen: dict[int, Chosen], progress: Callable[[str], None] | None = None) -> list[int]:
-    """The chosen frames, near-identical ones dropped (each compared with the last one kept), in file order."""
+    """The chosen frames, near-identical ones dropped (each compared with the last one kept, which takes on their
+    reasons and tracks), in file order. Frames the tracker disagreed on (KEEP) are always kept."""
     kept: list[int] = []
     last: np.ndarray | None = None
     for n, (seq, img) in enumerate(_colour(path, set(chosen)), 1):
         th = _thumb(img.data)
         if th is None:
             raise RecordingError(f"{path}: frame {seq}: the {img.format or 'colour'} image does not decode")
-        if last is None or not same_scene(last, th):
+        c = chosen[seq]
+        if last is None or any(r in KEEP for r in c.reasons) or not same_scene(last, th):
             kept.append(seq)
             last = th
+        else:
+            into = chosen[kept[-1]]
+            for r in c.reasons:
+                into.add(r)
+            into.tracks |= c.tracks
+            into.outcome = into.outcome or c.outcome
         if progress and n % 20 == 0:
             progress(f"{path.name}: {n}/{len(chosen)} chosen frames compared, {len(kept)} distinct")
     return kept
@@ -387,10 +396,11 @@ def finish(tmp: Path, out: Path) -> None:
     os.replace(tmp, out)
 
 
-def export(files: Sequence[str], out: Path, sel: Selection, labels: str = "detector", detector=None,
+def export(files: Sequence[str], out: Path, sel: Selection, labels: str = "detector", detector: Any = None,
            names: Sequence[str] = ("petiole", "stem_end"), most: int | None = None,
            progress: Callable[[str], None] | None = None) -> dict:
-    """Write the data set; returns its summary (also what the command prints)."""
+    """Write the data set; returns its summary (also what the command prints). detector: an
+    app.perception.detector.Detector whose boxes are the starting labels, else the recorded ones."""
     if labels not in LABELS:
         raise ExportError(f"--labels {labels!r}: detector or truth")
     if most is not None and most < 1:
@@ -408,13 +418,16 @@ def export(files: Sequence[str], out: Path, sel: Selection, labels: str = "detec
     for p in paths:
         ev = events[p] = read_events(p, want_truth=labels == "truth")
         got = choose(ev, sel)
-        if labels == "detector" and detector is None:  # a frame the detector never saw has no labels to start from
-            unseen = [s for s in got if s not in ev.detections]
+        # A frame the detector never saw, or the twin's truth does not cover (the last before a stop), has no labels
+        # to start from: an empty label file would teach "no cutting here".
+        known = ev.truth if labels == "truth" else ev.detections if detector is None else None
+        if known is not None:
+            unseen = [s for s in got if s not in known]
             for s in unseen:
                 del got[s]
             if unseen:
-                say(f"{p.name}: {counted(len(unseen), 'frame')} without recorded detections left out (the last "
-                    "before a stop); --weights labels them")
+                say(f"{p.name}: {counted(len(unseen), 'frame')} without recorded "
+                    f"{'truth' if labels == 'truth' else 'detections'} left out (the last before a stop)")
         say(f"{p.name}: {counted(len(ev.frames), 'frame')}, {len(got)} chosen ({sel.kind})")
         if sel.kind in ("all", "every"):  # the frames asked for, as they are
             kept = sorted(got, key=lambda s: got[s].stamp)
@@ -443,21 +456,18 @@ def export(files: Sequence[str], out: Path, sel: Selection, labels: str = "detec
                 split = "val" if n in val else "train"
                 n += 1
                 name = f"{p.stem}-{seq:06d}"
+                bgr = cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_COLOR)
+                if bgr is None:  # written as recorded, so it must decode as it is
+                    raise RecordingError(f"{p}: frame {seq}: the {img.format or 'colour'} image does not decode")
+                h, w = bgr.shape[:2]
                 (tmp / "images" / split / f"{name}{_suffix(img.format)}").write_bytes(img.data)
-                h, w = (ev.camera.height, ev.camera.width) if ev.camera is not None else (None, None)
                 if labels == "truth":
                     boxes = [(k, c[key]) for c in ev.truth.get(seq, [])
                              for k, key in ((0, "petiole_box"), (1, "stem_end_box"))]
                 elif detector is not None:
-                    rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_COLOR),
-                                       cv2.COLOR_BGR2RGB)
-                    h, w = rgb.shape[:2]
-                    boxes = [(d.cls, d.box) for d in detector.detect(rgb)]
+                    boxes = [(d.cls, d.box) for d in detector.detect(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))]
                 else:
                     boxes = [(d["cls"], d["box"]) for d in ev.detections.get(seq, [])]
-                if w is None:
-                    hw = cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_2).shape
-                    h, w = 2 * hw[0], 2 * hw[1]
                 lines = yolo_lines(boxes, w, h)
                 (tmp / "labels" / split / f"{name}.txt").write_text("".join(f"{x}\n" for x in lines))
                 c = chosen[(p, seq)]
@@ -469,7 +479,8 @@ def export(files: Sequence[str], out: Path, sel: Selection, labels: str = "detec
                 if n % 20 == 0:
                     say(f"written {n}/{len(frames)}")
         if not n:
-            raise ExportError(f"no frame of {', '.join(p.name for p in paths)} is {sel.kind}: nothing to export"
+            what = {"uncertain": "uncertain", "missed": "of a miss"}.get(sel.kind, "with labels to start from")
+            raise ExportError(f"no frame of {', '.join(p.name for p in paths)} is {what}: nothing to export"
                               + ("; try --select uncertain or every:N" if sel.kind == "missed" else ""))
         import yaml
 

@@ -10,20 +10,29 @@ become the whole layout. Every label is checked before any file is written, and 
 from __future__ import annotations
 
 import math
-import os
 import tempfile
 import zipfile
+import zlib
 from pathlib import Path, PurePosixPath
 
+from app.files import write_atomic
 from app.record.export import ExportError, check_out, finish
 
 SUBSETS = {"train": "train", "valid": "val"}  # CVAT's subset names → the layout's split folders
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 
 
+def _read(z: zipfile.ZipFile, member: str) -> bytes:
+    try:
+        return z.read(member)
+    except (zipfile.BadZipFile, zlib.error, RuntimeError, NotImplementedError, OSError) as e:
+        # a bad checksum, broken or encrypted data, a compression zipfile lacks
+        raise ExportError(f"{z.filename}: {member} cannot be read ({e}); export the task from CVAT again") from None
+
+
 def _lines(z: zipfile.ZipFile, member: str, ids: dict[int, int], nc: int) -> list[str]:
     try:
-        text = z.read(member).decode("utf-8")
+        text = _read(z, member).decode("utf-8")
     except UnicodeDecodeError:
         raise ExportError(f"{member}: not UTF-8 text; a label file is lines 'class cx cy w h'") from None
     out = []
@@ -57,7 +66,9 @@ def read_archive(path: Path, names: list[str]) -> dict[str, tuple[str, list[str]
         members = z.namelist()
         if "obj.names" not in members:
             raise ExportError(f"{path}: no obj.names: not CVAT's 'YOLO 1.1' format; export the task again as that")
-        theirs = [n.strip() for n in z.read("obj.names").decode("utf-8", "replace").splitlines() if n.strip()]
+        theirs = [n.strip() for n in _read(z, "obj.names").decode("utf-8", "replace").splitlines() if n.strip()]
+        if not theirs:
+            raise ExportError(f"{path}: obj.names lists no labels; export the task from CVAT again")
         unknown = [n for n in theirs if n not in names]
         if unknown:
             raise ExportError(f"{path}: label {unknown[0]!r} is not one of the detector's classes "
@@ -67,14 +78,16 @@ def read_archive(path: Path, names: list[str]) -> dict[str, tuple[str, list[str]
         images: dict[tuple[str, str], str] = {}
         for m in members:
             p = PurePosixPath(m)
-            if len(p.parts) != 2 or not p.parts[0].startswith("obj_") or not p.parts[0].endswith("_data"):
+            if m.endswith("/") or not p.parts or not p.parts[0].startswith("obj_") or not p.parts[0].endswith("_data"):
                 continue
-            sub = p.parts[0][4:-5]
+            if p.is_absolute() or ".." in p.parts:
+                raise ExportError(f"{path}: member {m!r} points outside the archive; refused")
+            sub = p.parts[0][4:-5]  # obj_<subset>_data/, and any folders CVAT kept below it
             if sub not in SUBSETS:
                 raise ExportError(f"{path}: subset {sub!r} ({m}); CVAT's YOLO subsets are train and valid")
             if p.suffix.lower() in IMAGE_SUFFIXES:
                 images[(sub, p.stem)] = m
-            elif p.suffix == ".txt":
+            elif p.suffix.lower() == ".txt":
                 if p.stem in found:
                     raise ExportError(f"{path}: {p.stem} is labelled twice ({m})")
                 found[p.stem] = (SUBSETS[sub], _lines(z, m, ids, len(theirs)), None)
@@ -86,17 +99,13 @@ def read_archive(path: Path, names: list[str]) -> dict[str, tuple[str, list[str]
     return found
 
 
-def _write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def import_labels(archive: Path, into: Path, names: list[str]) -> dict:
     """Labels of `archive` into the layout `into`; the counts (changed, unchanged, images left as they were)."""
     found = read_archive(archive, names)
     if (into / "data.yaml").is_file():
+        for split in ("train", "val"):
+            if (into / "images" / split).is_dir() and not (into / "labels" / split).is_dir():
+                raise ExportError(f"{into}: images/{split} without labels/{split}: not an export's folder")
         where: dict[str, Path] = {}
         for split in ("train", "val"):
             d = into / "images" / split
@@ -114,7 +123,7 @@ def import_labels(archive: Path, into: Path, names: list[str]) -> dict:
             if dst.is_file() and dst.read_text(encoding="utf-8") == text:
                 unchanged += 1
                 continue
-            _write(dst, text)
+            write_atomic(dst, text)
             changed += 1
         return {"into": str(into), "changed": changed, "unchanged": unchanged,
                 "not_in_archive": len(where) - len(found)}
@@ -133,7 +142,7 @@ def import_labels(archive: Path, into: Path, names: list[str]) -> dict:
                 (tmp / "images" / split).mkdir(parents=True)
                 (tmp / "labels" / split).mkdir(parents=True)
             for stem, (split, lines, img) in found.items():
-                (tmp / "images" / split / PurePosixPath(img).name).write_bytes(z.read(img))
+                (tmp / "images" / split / PurePosixPath(img).name).write_bytes(_read(z, img))
                 (tmp / "labels" / split / f"{stem}.txt").write_text("".join(f"{x}\n" for x in lines))
         (tmp / "data.yaml").write_text(yaml.safe_dump({"path": ".", "train": "images/train", "val": "images/val",
                                                         "nc": len(names), "names": list(names)}, sort_keys=False))
