@@ -81,3 +81,30 @@ def test_tracks_stay_certain_through_a_stop_and_a_start_and_predict_across_a_sch
         pred = tracker.predict(tr.ident, t_now + 5.0)
         where = s[0] + SPEED * truth.travel(0.0, t_now + 5.0)
         assert abs(pred.xy[0] - where) < 0.001 and pred.position_sigma < 0.002
+
+
+def test_the_cut_end_is_placed_from_its_own_sightings_not_from_a_petiole_seen_astray():
+    # Leaves over the petiole shift its box 1.5 mm up the stem, and a further millimetre from frame to frame; the
+    # cut end is seen to a fifth of a millimetre. Through a stop and a start, where the cut end lies when the jaws
+    # close (what the depth needs, against where the tool is) is known to that fifth.
+    rng = np.random.default_rng(3)
+    truth = BeltTimeline(RAMP, running=True)
+    belt = BeltTimeline(RAMP, running=True)
+    tracker = Tracker(TrackerConfig(belt_speed_prior=SPEED), belt)
+    for cmd_t, run in ((2.0, False), (3.0, True)):
+        truth.command(cmd_t, run)
+        belt.command(cmd_t, run)
+    end0 = np.array([-0.14, 0.32])  # the cut end; the petiole 40 mm along +x from it, the stem along the belt
+    cov = np.diag([0.0004**2, 0.0004**2, 0.0007**2])
+    for k in range(26):
+        t = 0.2 * k
+        end = end0 + np.array([SPEED * truth.travel(0.0, t), 0.0])
+        pet = end + np.array([0.040 + 0.0015 + rng.uniform(-0.001, 0.001), 0.0])
+        p = WorldPoint(np.array([*pet, 0.2024]), cov, 0, 0.9, (0.0, 0.0), "fused", 49)
+        e = WorldPoint(np.array([*(end + rng.normal(0, 0.0002, 2)), 0.2024]), cov, 1, 0.9, (0.0, 0.0), "fused", 49)
+        tracker.update([CuttingObservation(p, math.pi, 0.01, e, t)], t)
+    (tr,) = tracker.tracks()
+    t_close = 5.3
+    where = end0[0] + SPEED * truth.travel(0.0, t_close)
+    assert abs(tracker.cut_end(tr.ident, t_close)[0] - where) < 0.0003
+    assert tracker.cut_end(tr.ident + 1, t_close) is None

@@ -77,6 +77,10 @@ class FakeTracks:
     def disturb(self, ident: int) -> None:
         self.disturbed.append(ident)
 
+    def cut_end(self, ident: int, stamp: float) -> np.ndarray | None:
+        t = self.predict(ident, stamp)
+        return t.xy + t.stem_length * np.array([np.cos(t.yaw), np.sin(t.yaw)])
+
 
 @pytest.fixture
 def rig(cfg, arm, tmp_path):

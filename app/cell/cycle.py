@@ -52,6 +52,9 @@ SAME_STEM_LENGTH = 0.09  # m up the stem from a petiole where another petiole is
 # m between the cut ends paired with two petioles on one axis beyond which they are of two cuttings (two tracks of one
 # petiole differ by a few mm where one was paired with a root or a leaf's edge)
 OTHER_END = 0.03
+# m: the stem below the closed jaws, measured from the tool, may differ this much from the length measured on the
+# belt; more is a cut end confused, and the measured length stands
+HANGING_TOLERANCE = 0.005
 
 
 class CellState(Named):
@@ -114,6 +117,8 @@ class Tracks(Protocol):
     def retire(self, ident: int) -> list[int]: ...
 
     def disturb(self, ident: int) -> None: ...
+
+    def cut_end(self, ident: int, stamp: float) -> np.ndarray | None: ...
 
 
 @dataclass(frozen=True)
@@ -208,6 +213,7 @@ class Cycle:
         # The belt's commands, shared with the tracks; a cycle that only plans transfers has no tracks.
         self.belt: BeltTimeline = tracks.belt if tracks is not None else BeltTimeline(0.0, running=True)
         self._belt_on = False  # what the belt's valve was last told
+        self._closed_at = math.nan  # when the gripper's valve closed the jaws on the current cutting
         self._stood_since: float | None = None  # the belt stands for a cutting that is no target yet
         # Tracks that left the pick zone untaken, and why the cell refused each (the report's `refused`), or why
         # grading rejected it (`rejected`); where each was last seen (x, y).
@@ -358,6 +364,7 @@ class Cycle:
         elif self.phase == Phase.APPROACH:
             self.arm.set_valve("gripper", True)
             self.phase, self._deadline = Phase.CLOSING, now + self.cc.close_s
+            self._closed_at = now
         elif self.phase == Phase.CLOSING and now >= self._deadline:
             self._grasped(now)
         elif self.phase == Phase.TRANSFER:
@@ -545,6 +552,7 @@ class Cycle:
         rec.tracks_stamp = max((t.stamp for t in self.tracker.tracks()), default=math.nan)
         q = self.arm.joints()
         rec.grasp_tool_xyz = fk(self.model, q)[:3, 3].tolist()
+        hanging = self._hanging(rec)
         if self.arm.gripper_closed_empty():
             rec.outcome = "missed"
             self.arm.set_valve("gripper", False)
@@ -564,6 +572,8 @@ class Cycle:
         # The arm is ready for the next: the belt brings it (a stop scheduled for this one is taken back).
         self._belt_now(now, True)
         c = self.cc
+        if hanging is not None:
+            rec.stem_length = hanging
         found = self.transfer(q, rec.cell, rec.stem_length)
         self._ranked = None
         if found is None:
@@ -584,6 +594,20 @@ class Cycle:
         self._next_fresh = False
         if self._next is not None:
             self._schedule_belt(self._next)
+
+    def _hanging(self, rec: CuttingRecord) -> float | None:
+        """The stem below the jaws (m): from where the tool is, by the arm's own joints, to where the cut end lay
+        when the valve closed them (the stem moves on with the belt no further once they meet it), along the stem.
+        The depth follows it one for one; measured from the petiole as seen it would carry the petiole's detection
+        error and the grasp's offset along the stem. None (the length as measured stands) where the cut end is not
+        known, or where this disagrees with it by more than HANGING_TOLERANCE (another cutting's end)."""
+        track = next((t for t in self.tracker.tracks() if t.ident == rec.track), None)
+        end = self.tracker.cut_end(rec.track, self._closed_at)
+        if track is None or end is None or not math.isfinite(rec.stem_length):
+            return None
+        d = np.array([math.cos(track.yaw), math.sin(track.yaw)])  # petiole → cut end
+        hanging = float((end - np.asarray(rec.grasp_tool_xyz[:2])) @ d)
+        return hanging if abs(hanging - rec.stem_length) <= HANGING_TOLERANCE else None
 
     def _schedule_belt(self, choice: Choice) -> None:
         """The stop the choice was planned with, on the belt's timeline: the valve follows when it falls due."""

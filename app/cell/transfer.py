@@ -26,6 +26,8 @@ log = logging.getLogger("cell")
 # the transfer is about 0.12 s shorter and the approach after it 0.05 s. Beyond ±90° the wrist would lead.
 TURNS = np.radians(np.arange(-90.0, 91.0, 10.0))
 RANKED = 3  # clear candidates kept; the first is nearly always planned clear from where the jaws closed
+# m: turns ranked for a stem this much longer or shorter still rank the same (the jaws know it better once closed)
+RANKED_LENGTH = 0.005
 
 # (cell, inclination, stem length) the ranking was made for, and its (turn, clearance) pairs, best first.
 Ranked = tuple[tuple[int, float, float], list[tuple[float, float]]]
@@ -108,8 +110,9 @@ class Transfers:
         ranked (for the first, while the arm went for the cutting, from where the jaws were to close); where
         none of them is clear, the unturned one through ever higher via points with every planner."""
         for alpha in self.alphas_from(self.alpha[cell]):
-            key = (cell, alpha, stem_length)
-            turns = ranked[1] if ranked and ranked[0] == key else self.rank(q, cell, stem_length, alpha)
+            same = (ranked is not None and ranked[0][:2] == (cell, alpha)
+                    and abs(ranked[0][2] - stem_length) <= RANKED_LENGTH)
+            turns = ranked[1] if same else self.rank(q, cell, stem_length, alpha)
             tries = [(t, c, False) for t, c in turns]
             if self.motion.clear([_insertion_pose(self.cfg, self._cells[cell], stem_length, alpha, 0.0)], q):
                 last = CLEARANCES[-1]

@@ -87,6 +87,9 @@ class _Track:
     stem_length: float = math.nan
     stem_length_sigma: float = math.inf
     stem_samples: list = field(default_factory=list)  # (length m, yaw rad, variance m²) per paired frame
+    # Per paired frame: the cut end seen (m, base x-y), the belt's travel then (s at full speed) and the pair's yaw
+    # (rad): moved on with the belt since, their median is where the cut end lies (cut_end)
+    end_seen: list = field(default_factory=list)
     yaw_samples: list = field(default_factory=list)
     conf_sum: float = 0.0
     end_hits: int = 0
@@ -140,6 +143,7 @@ class Tracker:
         self._tracks: list[_Track] = []
         self._next = 1
         self._stamp: float | None = None
+        self._travelled = 0.0  # s at full speed the belt has run since the first frame (cut_end)
 
     def _new_filter(self, obs: CuttingObservation) -> KalmanFilter:
         """A new cutting starts at the belt's velocity with the belt's uncertainty: it lies on the belt, and
@@ -204,6 +208,8 @@ class Tracker:
         for t in self._tracks:
             self._predict(t.kf, t.stamp, stamp)
             t.stamp = stamp
+        if self._stamp is not None and stamp > self._stamp:
+            self._travelled += self.belt.travel(self._stamp, stamp)
         self._stamp = stamp
         self.belt.forget_before(stamp)  # every track is at stamp now
         n_t, n_o = len(self._tracks), len(observations)
@@ -264,6 +270,8 @@ class Tracker:
             var = float(d @ (o.petiole.cov[:2, :2] + o.stem_end.cov[:2, :2]) @ d)
             t.stem_samples.append((length, math.atan2(d[1], d[0]), var))
             del t.stem_samples[: -self.cfg.stem_window]
+            t.end_seen.append((o.stem_end.xyz[:2].copy(), self._travelled, math.atan2(d[1], d[0])))
+            del t.end_seen[: -self.cfg.stem_window]
             t.stem_length, t.stem_length_sigma = _robust_length(t.stem_samples, t.yaw, self.cfg.yaw_inlier,
                                                                 self.cfg.stem_inlier)
 
@@ -312,6 +320,21 @@ class Tracker:
                 self._tracks = [u for u in self._tracks if u is t or u.confirmed
                                 or np.linalg.norm(u.kf.x[:2] - t.kf.x[:2]) > self.cfg.gate_cap]
                 return
+
+    def cut_end(self, ident: int, stamp: float) -> np.ndarray | None:
+        """Where track `ident`'s cut end lies at `stamp` (base x, y; m): each cut end seen, in the frames whose
+        pairing agrees with the track's yaw, moved on by the belt since at the track's velocity; their median.
+        None where no such frame or no such track. The cut end is found to a fraction of a millimetre in a frame,
+        the petiole (under leaves, a box centre) less well: placed so, the petiole's errors drop out of it."""
+        for t in self._tracks:
+            if t.ident != ident or not math.isfinite(t.yaw):
+                continue
+            now = self._travelled + (self.belt.travel(self._stamp, stamp) if self._stamp is not None else 0.0)
+            v = t.kf.x[2:4]
+            seen = [xy + v * (now - at) for xy, at, a in t.end_seen
+                    if abs(math.remainder(a - t.yaw, math.tau)) <= self.cfg.yaw_inlier]
+            return np.median(np.array(seen), axis=0) if seen else None
+        return None
 
     def predict(self, ident: int, stamp: float, belt: BeltTimeline | None = None) -> TrackState:
         """Where track `ident` will be at `stamp` (its covariance grown accordingly), the belt run as its

@@ -205,6 +205,9 @@ class _Untaken:
     def disturb(self, ident: int) -> None:
         self.tracker.disturb(ident)
 
+    def cut_end(self, ident: int, stamp: float):
+        return self.tracker.cut_end(ident, stamp)
+
 
 def _iou(a: list[float], b: list[float]) -> float:
     w = min(a[2], b[2]) - max(a[0], b[0])
