@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from app import transforms
-from app.files import OutputError, atomic, check_writable, write_atomic
+from app.files import OutputError, atomic, check_new_folder, check_writable, write_atomic
 from app.usage import DEFAULT_WEIGHTS, UsageError, load_config, open_detector
 
 __all__ = ["DEFAULT_WEIGHTS", "UsageError", "build_parser", "main", "open_detector"]
@@ -212,10 +212,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise UsageError("app sim dataset: --n must be at least 1")
     variety = _variety(args)
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"app sim dataset: --out {out} is a file; name a folder (it is made)")
-    if out.exists() and any(out.iterdir()):
-        raise UsageError(f"app sim dataset: {out} exists and is not empty; choose a new folder")
+    try:
+        check_new_folder(out, "--out")
+    except OutputError as e:
+        raise UsageError(f"app sim dataset: {e}") from None
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:

@@ -50,6 +50,16 @@ def atomic(path: str | Path, mode: str = "wb") -> Iterator[IO]:
         yield f
 
 
+def check_new_folder(path: str | Path, what: str) -> None:
+    """OutputError unless path is a folder to be made, or an empty one: never a file written over, never a
+    grower's files mixed with ours."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise OutputError(f"{what} {p} is a file; name a folder (it is made)")
+    if p.exists() and any(p.iterdir()):
+        raise OutputError(f"{what} {p} exists and is not empty; choose a new folder")
+
+
 def write_atomic(path: str | Path, data: bytes | str) -> None:
     with atomic(path, "wb" if isinstance(data, bytes) else "w") as f:
         f.write(data)

@@ -93,7 +93,6 @@ def _label_dir(images: Path) -> Path:
 def read_labels(path: Path, nc: int) -> np.ndarray:
     if not path.is_file():
         raise DatasetError(f"{path}: label file missing (an image without objects needs an empty file)")
-    rows = []
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as e:
@@ -101,21 +100,27 @@ def read_labels(path: Path, nc: int) -> np.ndarray:
             from None
     except OSError as e:
         raise DatasetError(f"{path}: cannot read ({e.strerror})") from None
+    return parse_labels(text, str(path), nc)
+
+
+def parse_labels(text: str, where: str, nc: int) -> np.ndarray:
+    """The (n, 5) rows of a label file's text; DatasetError naming `where` and the line otherwise."""
+    rows = []
     for no, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         parts = line.split()
         if len(parts) != 5:
-            raise DatasetError(f"{path}:{no}: expected 'class cx cy w h', got {line!r}")
+            raise DatasetError(f"{where}:{no}: expected 'class cx cy w h', got {line!r}")
         try:
             cls = int(parts[0])
             vals = [float(v) for v in parts[1:]]
         except ValueError:
-            raise DatasetError(f"{path}:{no}: not numbers: {line!r}") from None
+            raise DatasetError(f"{where}:{no}: not numbers: {line!r}") from None
         if not 0 <= cls < nc:
-            raise DatasetError(f"{path}:{no}: class id {cls} out of range 0..{nc - 1}")
+            raise DatasetError(f"{where}:{no}: class id {cls} out of range 0..{nc - 1}")
         if not all(math.isfinite(v) and 0.0 <= v <= 1.0 for v in vals) or vals[2] <= 0 or vals[3] <= 0:
-            raise DatasetError(f"{path}:{no}: box values must be normalised to (0, 1]: {line!r}")
+            raise DatasetError(f"{where}:{no}: box values must be normalised to (0, 1]: {line!r}")
         rows.append([cls, *vals])
     return np.array(rows, dtype=np.float32).reshape(-1, 5)
 

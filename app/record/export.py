@@ -126,8 +126,7 @@ class Events:
 
 
 def read_events(path: Path, want_truth: bool = False) -> Events:
-    from app import calibration
-    from app.record.replay import _camera, _shaped
+    from app.record.replay import _camera, _shaped, camera_pose
 
     rec = Recording.open(path)
     ev = Events(Path(path))
@@ -139,15 +138,7 @@ def read_events(path: Path, want_truth: bool = False) -> Events:
         elif m.topic == topics.CALIBRATION and ev.camera is None:
             ev.camera = _camera(m)
         elif m.topic == topics.TF and ev.T_base_camera is None:
-            from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
-
-            tf = m.proto(FrameTransform)
-            if (tf.parent_frame_id, tf.child_frame_id) == (topics.BASE_FRAME, topics.CAMERA_FRAME):
-                T = np.eye(4)
-                r = tf.rotation
-                T[:3, :3] = calibration.quat_to_matrix(np.array([r.x, r.y, r.z, r.w]))
-                T[:3, 3] = [tf.translation.x, tf.translation.y, tf.translation.z]
-                ev.T_base_camera = T
+            ev.T_base_camera = camera_pose(m)
         elif m.topic == topics.DETECTIONS:
             d = _shaped(m, {"seq": int, "detections": [{"cls": int, "conf": float, "box": [float, 4]}]})
             ev.detections[d["seq"]] = d["detections"]
@@ -383,10 +374,12 @@ def cvat_zip(root: Path, names: list[str], out: Path) -> None:
 
 
 def check_out(out: Path, what: str) -> None:
-    if out.exists() and not out.is_dir():
-        raise ExportError(f"{what} {out} is a file; name a folder (it is made)")
-    if out.exists() and any(out.iterdir()):
-        raise ExportError(f"{what} {out} exists and is not empty; choose a new folder")
+    from app.files import OutputError, check_new_folder
+
+    try:
+        check_new_folder(out, what)
+    except OutputError as e:
+        raise ExportError(str(e)) from None
 
 
 def finish(tmp: Path, out: Path) -> None:

@@ -9,7 +9,6 @@ become the whole layout. Every label is checked before any file is written, and 
 
 from __future__ import annotations
 
-import math
 import tempfile
 import zipfile
 import zlib
@@ -31,27 +30,16 @@ def _read(z: zipfile.ZipFile, member: str) -> bytes:
 
 
 def _lines(z: zipfile.ZipFile, member: str, ids: dict[int, int], nc: int) -> list[str]:
+    from models.data import DatasetError, parse_labels
+
     try:
-        text = _read(z, member).decode("utf-8")
+        rows = parse_labels(_read(z, member).decode("utf-8"), member, nc)
     except UnicodeDecodeError:
         raise ExportError(f"{member}: not UTF-8 text; a label file is lines 'class cx cy w h'") from None
-    out = []
-    for no, line in enumerate(text.splitlines(), 1):
-        if not line.strip():
-            continue
-        parts = line.split()
-        try:
-            if len(parts) != 5:
-                raise ValueError
-            cls, vals = int(parts[0]), [float(v) for v in parts[1:]]
-        except ValueError:
-            raise ExportError(f"{member}:{no}: expected 'class cx cy w h', got {line!r}") from None
-        if cls not in ids:
-            raise ExportError(f"{member}:{no}: class id {cls} is not in obj.names (0..{nc - 1})")
-        if not all(math.isfinite(v) and 0.0 <= v <= 1.0 for v in vals) or vals[2] <= 0 or vals[3] <= 0:
-            raise ExportError(f"{member}:{no}: box values must be normalised to (0, 1]: {line!r}")
-        out.append(f"{ids[cls]} {vals[0]:.6f} {vals[1]:.6f} {vals[2]:.6f} {vals[3]:.6f}")
-    return out
+    except DatasetError as e:
+        raise ExportError(str(e)) from None
+    # 6 decimals, as the export writes them: a label read and written again is the same text
+    return [f"{ids[int(c)]} {x:.6f} {y:.6f} {w:.6f} {h:.6f}" for c, x, y, w, h in rows.tolist()]
 
 
 def read_archive(path: Path, names: list[str]) -> dict[str, tuple[str, list[str], str | None]]:

@@ -43,6 +43,18 @@ def _camera(m: Recorded) -> CameraInfo:
                       np.array(msg.D, dtype=float), "recorded")
 
 
+def camera_pose(m: Recorded) -> np.ndarray | None:
+    """T_base_camera from a /tf message, or None where it is another frame's transform."""
+    tf = m.proto(FrameTransform)
+    if (tf.parent_frame_id, tf.child_frame_id) != (topics.BASE_FRAME, topics.CAMERA_FRAME):
+        return None
+    T = np.eye(4)
+    r = tf.rotation
+    T[:3, :3] = calibration.quat_to_matrix(np.array([r.x, r.y, r.z, r.w]))
+    T[:3, 3] = [tf.translation.x, tf.translation.y, tf.translation.z]
+    return T
+
+
 def _decode_frame(path: Path, colour: Recorded, depth: Recorded) -> Frame:
     c, d = colour.proto(CompressedImage), depth.proto(RawImage)
     bgr = cv2.imdecode(np.frombuffer(c.data, dtype=np.uint8), cv2.IMREAD_COLOR)
@@ -142,12 +154,7 @@ def _context(rec: Recording) -> _Context:
         elif m.topic == topics.CALIBRATION and cam is None:
             cam = _camera(m)
         elif m.topic == topics.TF and T is None:
-            tf = m.proto(FrameTransform)
-            if (tf.parent_frame_id, tf.child_frame_id) == (topics.BASE_FRAME, topics.CAMERA_FRAME):
-                T = np.eye(4)
-                r = tf.rotation
-                T[:3, :3] = calibration.quat_to_matrix(np.array([r.x, r.y, r.z, r.w]))
-                T[:3, 3] = [tf.translation.x, tf.translation.y, tf.translation.z]
+            T = camera_pose(m)
         elif m.topic == topics.DETECTIONS:
             d = _shaped(m, _DETECTIONS)
             dets[d["seq"]] = d["detections"]
