@@ -104,7 +104,7 @@ def test_every_command_follows_the_rules_of_ctl_and_says_why_it_refuses(served):
         assert await cmd("start", csrf) == (200, {"ok": True, "state": "homing"})
         code, body = await cmd("start", csrf)
         assert code == 409 and "start applies when idle" in body["error"]
-        await _until(client, lambda s: s["phase"] not in AT_REST)  # the arm goes for a cutting
+        await _until(client, lambda s: s["phase"] not in AT_REST + ("homing",))  # the arm goes for a cutting
         code, body = await cmd("tray-replaced", csrf)
         assert code == 409 and "pause it first" in body["error"]
         assert (await cmd("pause", csrf))[0] == 200
