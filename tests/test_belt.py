@@ -108,3 +108,27 @@ def test_the_cut_end_is_placed_from_its_own_sightings_not_from_a_petiole_seen_as
     where = end0[0] + SPEED * truth.travel(0.0, t_close)
     assert abs(tracker.cut_end(tr.ident, t_close)[0] - where) < 0.0003
     assert tracker.cut_end(tr.ident + 1, t_close) is None
+
+
+def test_the_cut_end_is_placed_by_its_own_motion_where_the_petiole_s_box_creeps():
+    # Leaves slide off the petiole as the cutting rides on: its box creeps 0.3 mm a frame along the stem, so the
+    # track's velocity runs 1.5 mm/s ahead of the belt's. Moved on at that velocity, sightings of the cut end from
+    # seconds before would put it millimetres off; by their own motion it is placed to a third of a millimetre,
+    # where one sighting in five is another stem's end 6 mm off.
+    rng = np.random.default_rng(5)
+    belt = BeltTimeline(RAMP, running=True)
+    tracker = Tracker(TrackerConfig(belt_speed_prior=SPEED), belt)
+    end0 = np.array([-0.14, 0.32])
+    cov = np.diag([0.0004**2, 0.0004**2, 0.0007**2])
+    for k in range(26):
+        t = 0.1 * k
+        end = end0 + np.array([SPEED * t, 0.0])
+        pet = end + np.array([0.040 + 0.0003 * k, 0.0])
+        seen = end + rng.normal(0, 0.0002, 2) + (np.array([-0.006, 0.0]) if k % 5 == 2 else 0.0)
+        p = WorldPoint(np.array([*pet, 0.2024]), cov, 0, 0.9, (0.0, 0.0), "fused", 49)
+        e = WorldPoint(np.array([*seen, 0.2024]), cov, 1, 0.9, (0.0, 0.0), "fused", 49)
+        tracker.update([CuttingObservation(p, math.pi, 0.01, e, t)], t)
+    (tr,) = tracker.tracks()
+    assert tr.velocity[0] > SPEED + 0.001  # the petiole's creep: the track runs ahead of the belt
+    t_close = 2.8
+    assert abs(tracker.cut_end(tr.ident, t_close)[0] - (end0[0] + SPEED * t_close)) < 0.0003

@@ -41,6 +41,9 @@ class TrackerConfig:
     same_stem_length: float = 0.09  # m up the stem from a petiole where another petiole is of the same cutting
     stem_window: int = 25  # frames of petiole → cut end length kept per track
     stem_inlier: float = 0.0015  # m from the samples' median at least: farther is a stem end seen wrongly
+    # s at full speed the cut end's sightings must span for their own motion to place it (else the track's velocity
+    # moves them on): over less, a fifth of a millimetre in each says too little of its speed
+    end_fit_travel: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -88,7 +91,7 @@ class _Track:
     stem_length_sigma: float = math.inf
     stem_samples: list = field(default_factory=list)  # (length m, yaw rad, variance m²) per paired frame
     # Per paired frame: the cut end seen (m, base x-y), the belt's travel then (s at full speed) and the pair's yaw
-    # (rad): moved on with the belt since, their median is where the cut end lies (cut_end)
+    # (rad): where the cut end lies follows from them (cut_end)
     end_seen: list = field(default_factory=list)
     yaw_samples: list = field(default_factory=list)
     conf_sum: float = 0.0
@@ -115,6 +118,30 @@ def _robust_length(samples: list[tuple[float, float, float]], yaw: float, yaw_in
     mean = float(w @ a / w.sum())
     spread = float(np.std(a)) / math.sqrt(len(a)) if len(a) > 1 else math.inf
     return mean, max(math.sqrt(1.0 / float(w.sum())), spread)
+
+
+def _moving_point(travel: np.ndarray, xy: np.ndarray, velocity: np.ndarray, min_span: float) -> np.ndarray:
+    """Where a point riding the belt lies at travel 0, from its sightings `xy` (m) at `travel` (s at full speed,
+    before 0 negative): least median of squares, then least squares. Of the lines through two sightings, the one
+    the sightings lie nearest in the median gives their scatter; those within 2.5 times it are the point (another
+    stem's end, or the cut end seen under a leaf for a while, lie off it), and the line through them says where it
+    is. Where they span less than `min_span` of travel, their median moved on at `velocity` (m/s)."""
+    n = len(travel)
+    i, j = np.triu_indices(n, 1)
+    apart = np.abs(travel[j] - travel[i]) >= 0.25 * min_span
+    if n < 4 or float(np.ptp(travel)) < min_span or not apart.any():
+        return np.median(xy - velocity * travel[:, None], axis=0)
+    i, j = i[apart], j[apart]
+    slope = (xy[j] - xy[i]) / (travel[j] - travel[i])[:, None]
+    at0 = xy[i] - slope * travel[i][:, None]
+    off = np.linalg.norm(xy[None] - at0[:, None] - travel[None, :, None] * slope[:, None], axis=2)
+    med = np.median(off, axis=1)
+    k = int(np.argmin(med))
+    keep = off[k] <= 2.5 * 1.4826 * (1.0 + 5.0 / (n - 2)) * max(float(med[k]), 1e-5)
+    if keep.sum() < 3 or float(np.ptp(travel[keep])) < min_span:
+        return np.median(xy - velocity * travel[:, None], axis=0)
+    a = np.column_stack([np.ones(int(keep.sum())), travel[keep]])
+    return np.linalg.lstsq(a, xy[keep], rcond=None)[0][0]
 
 
 def _robust_yaw(samples: list[float], frame_sigma: float, inlier: float) -> tuple[float, float]:
@@ -322,18 +349,21 @@ class Tracker:
                 return
 
     def cut_end(self, ident: int, stamp: float) -> np.ndarray | None:
-        """Where track `ident`'s cut end lies at `stamp` (base x, y; m): each cut end seen, in the frames whose
-        pairing agrees with the track's yaw, moved on by the belt since at the track's velocity; their median.
-        None where no such frame or no such track. The cut end is found to a fraction of a millimetre in a frame,
-        the petiole (under leaves, a box centre) less well: placed so, the petiole's errors drop out of it."""
+        """Where track `ident`'s cut end lies at `stamp` (base x, y; m), from each cut end seen in the frames whose
+        pairing agrees with the track's yaw: a line through them against the belt's travel, the sightings off it
+        by more than the rest left out (`_moving_point`). None where no such frame or no such track. The cut end
+        is found to a fraction of a millimetre in a frame, the petiole (under leaves, a box centre) less well: so
+        the cut end is placed by its own motion, neither the petiole's place nor its velocity enter."""
         for t in self._tracks:
             if t.ident != ident or not math.isfinite(t.yaw):
                 continue
             now = self._travelled + (self.belt.travel(self._stamp, stamp) if self._stamp is not None else 0.0)
-            v = t.kf.x[2:4]
-            seen = [xy + v * (now - at) for xy, at, a in t.end_seen
+            seen = [(xy, at) for xy, at, a in t.end_seen
                     if abs(math.remainder(a - t.yaw, math.tau)) <= self.cfg.yaw_inlier]
-            return np.median(np.array(seen), axis=0) if seen else None
+            if not seen:
+                return None
+            travel = np.array([at - now for _, at in seen])
+            return _moving_point(travel, np.array([xy for xy, _ in seen]), t.kf.x[2:4], self.cfg.end_fit_travel)
         return None
 
     def predict(self, ident: int, stamp: float, belt: BeltTimeline | None = None) -> TrackState:
