@@ -552,7 +552,6 @@ class Cycle:
         rec.tracks_stamp = max((t.stamp for t in self.tracker.tracks()), default=math.nan)
         q = self.arm.joints()
         rec.grasp_tool_xyz = fk(self.model, q)[:3, 3].tolist()
-        hanging = self._hanging(rec)
         if self.arm.gripper_closed_empty():
             rec.outcome = "missed"
             self.arm.set_valve("gripper", False)
@@ -566,14 +565,15 @@ class Cycle:
             self._record(now)
             self.phase = Phase.RELEASED
             return
+        hanging = self._hanging(rec)  # from its track's sightings, before the track is retired
+        if hanging is not None:
+            rec.stem_length = hanging
         # The cutting is off the belt: one laid where it lay (a belt standing still) is another cutting.
         # Its other petioles (leaf pairs up the stem) rise with it: not cuttings leaving the zone untaken.
         self._gone.update(self.tracker.retire(rec.track))
         # The arm is ready for the next: the belt brings it (a stop scheduled for this one is taken back).
         self._belt_now(now, True)
         c = self.cc
-        if hanging is not None:
-            rec.stem_length = hanging
         found = self.transfer(q, rec.cell, rec.stem_length)
         self._ranked = None
         if found is None:

@@ -129,19 +129,18 @@ def _moving_point(travel: np.ndarray, xy: np.ndarray, velocity: np.ndarray, min_
     n = len(travel)
     i, j = np.triu_indices(n, 1)
     apart = np.abs(travel[j] - travel[i]) >= 0.25 * min_span
-    if n < 4 or float(np.ptp(travel)) < min_span or not apart.any():
-        return np.median(xy - velocity * travel[:, None], axis=0)
-    i, j = i[apart], j[apart]
-    slope = (xy[j] - xy[i]) / (travel[j] - travel[i])[:, None]
-    at0 = xy[i] - slope * travel[i][:, None]
-    off = np.linalg.norm(xy[None] - at0[:, None] - travel[None, :, None] * slope[:, None], axis=2)
-    med = np.median(off, axis=1)
-    k = int(np.argmin(med))
-    keep = off[k] <= 2.5 * 1.4826 * (1.0 + 5.0 / (n - 2)) * max(float(med[k]), 1e-5)
-    if keep.sum() < 3 or float(np.ptp(travel[keep])) < min_span:
-        return np.median(xy - velocity * travel[:, None], axis=0)
-    a = np.column_stack([np.ones(int(keep.sum())), travel[keep]])
-    return np.linalg.lstsq(a, xy[keep], rcond=None)[0][0]
+    if n >= 4 and float(np.ptp(travel)) >= min_span and apart.any():
+        i, j = i[apart], j[apart]
+        slope = (xy[j] - xy[i]) / (travel[j] - travel[i])[:, None]
+        at0 = xy[i] - slope * travel[i][:, None]
+        off = np.linalg.norm(xy[None] - at0[:, None] - travel[None, :, None] * slope[:, None], axis=2)
+        med = np.median(off, axis=1)
+        k = int(np.argmin(med))
+        keep = off[k] <= 2.5 * 1.4826 * (1.0 + 5.0 / (n - 2)) * max(float(med[k]), 1e-5)
+        if keep.sum() >= 3 and float(np.ptp(travel[keep])) >= min_span:
+            a = np.column_stack([np.ones(int(keep.sum())), travel[keep]])
+            return np.linalg.lstsq(a, xy[keep], rcond=None)[0][0]
+    return np.median(xy - velocity * travel[:, None], axis=0)
 
 
 def _robust_yaw(samples: list[float], frame_sigma: float, inlier: float) -> tuple[float, float]:

@@ -212,7 +212,7 @@ class _Untaken:
     def disturb(self, ident: int) -> None:
         self.tracker.disturb(ident)
 
-    def cut_end(self, ident: int, stamp: float):
+    def cut_end(self, ident: int, stamp: float) -> np.ndarray | None:
         return self.tracker.cut_end(ident, stamp)
 
 
