@@ -185,3 +185,24 @@ def test_a_cutting_refused_by_the_planner_is_counted_under_its_kind_not_its_mess
     tracks._tracks[0] = replace(tracks._tracks[0], xy=tracks._tracks[0].xy + [0.03, 0.0])  # in the zone
     assert cycle.choose(0.0, fake.q, 0.1) is None
     assert cycle.targets.refused[0] == "out of the joints' limits"
+
+
+def test_the_next_approach_is_bent_while_the_arm_is_busy_unless_the_belt_must_stop_during_the_search(rig):
+    # While a cutting is carried to the tray the next approach's path is bent as gets there soonest; the cycle's
+    # step, which switches the belt's valve, waits on that search, so where the stop that holds the target falls
+    # due within it the approach is planned unbent and the stop goes out on time.
+    cycle, fake, tracks, book = rig
+    tracks._tracks[1] = replace(tracks._tracks[1], xy=tracks._tracks[0].xy - [0.04, 0.03])  # the next one near
+    cycle.start(0.0)
+    _run(cycle, fake, 0.0, lambda: cycle.phase == Phase.TRANSFER)
+    assert cycle._next is not None and cycle._next.bent, cycle.targets.refused
+    (t,) = tracks.tracks()
+    now, cc = cycle._now, cycle.cc
+    belt = tracks.belt.copy()
+    soon = now + 0.5 * cc.bend_s
+    belt.command(soon, False)
+    choice = cycle.targets.intercept(t, fake.q, now + 1.5, now, (belt, soon), bend=True)
+    assert not choice.bent
+    later = tracks.belt.copy()
+    later.command(now + 2 * cc.bend_s, False)
+    assert cycle.targets.intercept(t, fake.q, now + 1.5, now, (later, now + 2 * cc.bend_s), bend=True).bent

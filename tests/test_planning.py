@@ -203,23 +203,26 @@ def _off_axis(arm, traj, end: int, axis: np.ndarray, within: float) -> float:
     return float(np.linalg.norm(d[:inside] - np.outer(along[:inside], axis), axis=1).max())
 
 
-def _legs(cfg, arm) -> tuple[float, list[float], list[float]]:
-    """Transfers from four pick-zone points into four tray cells and the approaches back: the TCP's largest
-    distance from the via points' axes near the ends, and per leg the highest rise above its ends and the
-    duration."""
+def _legs(cfg, arm, bend: bool = True) -> tuple[float, list[float], list[float]]:
+    """Transfers from four pick-zone points into four tray cells and the approaches back, planned as the cycle
+    plans them (with `bend`, their paths bent as gets there soonest): the TCP's largest distance from the via
+    points' axes near the ends, and per leg the highest rise above its ends and the duration."""
     from app.cell.targets import Targets
 
     cyc = Cycle(cfg, arm, None, None, None)
     cc, targets = cyc.cc, Targets(cfg, cyc.cc, cyc.motion, None)
     up = np.array([0.0, 0.0, 1.0])
+    length = cfg.insertion.grip_to_stem_end
     worst, peaks, durations = 0.0, [], []
     for i, pick in enumerate(layout.pick_zone_points(cfg, 2, 2)):
         grasp = layout.grasp_pose(0.6 * i, pick)
         q = ik.ik(arm, grasp)
         for cell in (0, 9, 22, 31):
-            traj, _, alpha, turn = cyc.transfer(q, cell, cfg.insertion.grip_to_stem_end)
+            alpha = cyc.transfers.alpha[cell]
+            ranked = ((cell, alpha, length), cyc.transfers.rank(q, cell, length, alpha, bend=bend))
+            traj, _, alpha, turn = cyc.transfers.plan(q, cell, length, ranked)
             ins = fk(arm, traj.sample(traj.duration)[0])
-            back, _ = targets.approach(traj.sample(traj.duration)[0], grasp)
+            back, _, _ = targets.approach(traj.sample(traj.duration)[0], grasp, search=bend)
             worst = max(worst, _off_axis(arm, traj, 0, up, 0.7 * cc.lift),
                         _off_axis(arm, traj, -1, ins[:3, 1], 0.7 * cc.approach),
                         _off_axis(arm, back, 0, ins[:3, 1], 0.7 * cc.retract),
@@ -234,11 +237,24 @@ def _legs(cfg, arm) -> tuple[float, list[float], list[float]]:
 
 def test_the_jaws_leave_and_arrive_along_their_axis(cfg, arm, monkeypatch):
     """The paths' corners are rounded off, not their ends: the jaws come down onto the cutting and into the tray
-    cell, and leave the stem they released, along the via point's axis; between the via points the path rises
-    far less than a chordal spline's, and the legs are shorter for it."""
-    worst, peaks, durations = _legs(cfg, arm)
+    cell, and leave the stem they released, along the via point's axis, bent between the via points or not;
+    between them the path rises far less than a chordal spline's, and the legs are shorter for it."""
+    worst, _, _ = _legs(cfg, arm)
+    assert worst <= 0.002
+    worst, peaks, durations = _legs(cfg, arm, bend=False)
     assert worst <= 0.002
     monkeypatch.setattr(topp, "KNOT_EXPONENT", 1.0)
-    _, chordal_peaks, chordal_durations = _legs(cfg, arm)
+    _, chordal_peaks, chordal_durations = _legs(cfg, arm, bend=False)
     assert np.mean(peaks) < 0.8 * np.mean(chordal_peaks)
     assert np.mean(durations) < 0.95 * np.mean(chordal_durations)
+
+
+def test_a_leg_bent_between_its_via_points_gets_there_sooner(cfg, arm):
+    """The spline through the four points is one path of many between the via points: bent where its timing says,
+    every leg of a tray's transfers and approaches is as fast or faster, and on average they are markedly
+    faster, within every limit (topp.plan checks them at 1 kHz) and clear of the cell (the cycle's planning
+    checks that)."""
+    _, _, bent = _legs(cfg, arm)
+    _, _, plain = _legs(cfg, arm, bend=False)
+    assert all(b <= p + 2e-3 for b, p in zip(bent, plain, strict=True))
+    assert np.mean(bent) < 0.98 * np.mean(plain)

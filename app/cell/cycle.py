@@ -141,6 +141,9 @@ class CycleConfig:
     max_length_sigma: float = 0.0005
     yaw_replan: float = math.radians(5)  # a precomputed plan whose target's yaw has since moved this far is redone
     plan_compute_s: float = 0.05  # s a choice and its plan take on the target device, when made at the start
+    # s a bend's search (topp.bend) may take on the target device: searched only where the belt's valve has nothing
+    # due sooner, for the cycle's step that switches it waits on the search
+    bend_s: float = 0.3
     intercept_iterations: int = 3
     retries: int = 1  # a cutting the jaws closed beside is gone for again this often, while it is a target
     # s the belt stands for a cutting in the pick zone that is no target yet (a miss being found again, a track
@@ -309,10 +312,10 @@ class Cycle:
         self.book.replace_tray()
         log.info("tray replaced: tray %d", self.book.tray_id)
 
-    def choose(self, now: float, q_from: np.ndarray, t_leave: float) -> Choice | None:
+    def choose(self, now: float, q_from: np.ndarray, t_leave: float, bend: bool = False) -> Choice | None:
         """The next target and its approach, leaving q_from at t_leave (app.cell.targets), among the tracks
-        not gone for yet."""
-        return self.targets.choose(now, q_from, t_leave, self._taken)
+        not gone for yet; `bend`: its path bent as gets there soonest (a choice made while the arm is busy)."""
+        return self.targets.choose(now, q_from, t_leave, self._taken, bend)
 
     def transfer(self, q: np.ndarray, cell: int, stem_length: float
                  ) -> tuple[JointTrajectory, float, float, float] | None:
@@ -536,14 +539,15 @@ class Cycle:
         t0 = time.perf_counter()
         alpha = self.transfers.alpha[cell]
         self._ranked = ((cell, alpha, nxt.stem_length),
-                        self.transfers.rank(nxt.traj.sample(nxt.traj.duration)[0], cell, nxt.stem_length, alpha))
+                        self.transfers.rank(nxt.traj.sample(nxt.traj.duration)[0], cell, nxt.stem_length, alpha,
+                                            bend=all(t > now + self.cc.bend_s for t, _ in self.belt.scheduled(now))))
         self._cur.rank_s = time.perf_counter() - t0
         self.phase = Phase.APPROACH
         self.sink.target(now, {"track": t.ident, "cell": cell, "xyz": nxt.xyz.tolist(), "yaw": float(t.yaw),
                                "arrive_s": now + nxt.traj.duration, "stem_length": nxt.stem_length,
                                # what the choice was made from, for a replay to ask it again
                                "leave_s": nxt.t_leave, "q_from": nxt.q_from.tolist(), "tracks_stamp": t.stamp,
-                               "chosen_s": nxt.t_chosen})
+                               "chosen_s": nxt.t_chosen, "bent": nxt.bent})
 
     def _grasped(self, now: float) -> None:
         rec = self._cur
@@ -590,7 +594,8 @@ class Cycle:
         # While the cutting travels: the next target, planned from the insertion pose onwards.
         # It leaves when the release is done: the push and the opening end on control periods, so a few periods
         # of slack make sure the plan waits for the arm, never the arm for a plan already stale.
-        self._next = self.choose(now, q_i, now + traj.duration + c.push_s + c.open_s + 4 * self.model_period)
+        self._next = self.choose(now, q_i, now + traj.duration + c.push_s + c.open_s + 4 * self.model_period,
+                                 bend=True)
         self._next_fresh = False
         if self._next is not None:
             self._schedule_belt(self._next)

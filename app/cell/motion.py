@@ -8,7 +8,7 @@ import numpy as np
 
 from app.kinematics import ik
 from app.kinematics.model import ArmModel
-from app.planning import planner
+from app.planning import planner, topp
 from app.planning.collision import CellGeometry
 from app.planning.planner import CellPlanner
 from app.planning.trajectory import JointTrajectory
@@ -18,11 +18,19 @@ class Motion:
     def __init__(self, model: ArmModel, geometry: CellGeometry, method: CellPlanner) -> None:
         self.model, self.geometry, self.method = model, geometry, method
 
-    def plan(self, waypoints: np.ndarray, fallback: bool = True) -> tuple[JointTrajectory, float]:
+    def plan(self, waypoints: np.ndarray, fallback: bool = True, bend: np.ndarray | None = None
+             ) -> tuple[JointTrajectory, float]:
         """A trajectory through the waypoints that is clear of the cell (Collision where none is found); with
-        `fallback`, the other planners where the configured one's path would touch."""
+        `fallback`, the other planners where the configured one's path would touch. bend: the time-optimal
+        path's between the via points (topp.bend), tried first where the configured planner is that one."""
         methods = [self.method] + [m for m in planner.CELL_PLANNERS if m != self.method and fallback]
-        return planner.plan_clear(self.model, waypoints, methods, self.geometry.check)
+        bend = bend if self.method == CellPlanner.TOPP else None
+        return planner.plan_clear(self.model, waypoints, methods, self.geometry.check, bend)
+
+    def bend(self, waypoints: np.ndarray) -> np.ndarray | None:
+        """The bend that gets the time-optimal planner through the waypoints soonest (None: none faster, or
+        another planner is configured)."""
+        return topp.bend(self.model, waypoints) if self.method == CellPlanner.TOPP else None
 
     def plan_to(self, a: np.ndarray, b: np.ndarray) -> JointTrajectory:
         w = np.array([a, a + (b - a) / 3, a + 2 * (b - a) / 3, b])

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +43,7 @@ class Choice:
     # the belt is not run any more.
     belt_stop: float | None = None
     t_chosen: float = math.nan  # when the choice was made (what the belt had been told by then counts)
+    bent: bool = False  # chosen with its path's bend searched (topp.bend)
 
 
 # What the report counts a refused cutting under, per kind of planning failure: one name per kind, not a
@@ -83,10 +85,13 @@ class Targets:
         belt.command(t_stop, False)
         return belt, t_stop
 
-    def choose(self, now: float, q_from: np.ndarray, t_leave: float, taken: set[int]) -> Choice | None:
+    def choose(self, now: float, q_from: np.ndarray, t_leave: float, taken: set[int], bend: bool = False
+               ) -> Choice | None:
         """The next target and its approach trajectory, leaving q_from at t_leave: the first confirmed,
         certain, reachable track within spec (the grader's) whose intercept lies in the pick zone. A function of
-        the tracks, q_from and t_leave only, so a replay asks it again with the recorded ones."""
+        the tracks, q_from and t_leave only, so a replay asks it again with the recorded ones. `bend`: the
+        approach's path bent as gets there soonest (topp.bend: a search of about a tenth of a second, for a
+        choice made while the arm is busy)."""
         bx = self.cfg.belt.pick_x
         cands = []
         tracks = self.tracks.tracks()
@@ -118,20 +123,24 @@ class Targets:
                 log.debug("track %d not yet: x %.3f", t.ident, guess.xy[0])
                 continue
             try:
-                return self.intercept(t, q_from, t_leave, now, held)
+                return self.intercept(t, q_from, t_leave, now, held, bend)
             except PlanningError as e:  # out of the zone, uncertain, out of reach or limits, no clear way
                 self.refused[t.ident] = _reason(e)
                 log.debug("track %d refused: %s", t.ident, e)
         return None
 
-    def intercept(self, t: TrackState, q_from: np.ndarray, t_leave: float, now: float, held=None) -> Choice:
+    def intercept(self, t: TrackState, q_from: np.ndarray, t_leave: float, now: float, held=None,
+                  bend: bool = False) -> Choice:
         """The approach that meets track t where it will be when the gripper arrives (Refused where that
-        lies outside the pick zone or is not certain enough)."""
+        lies outside the pick zone or is not certain enough); `bend`: its path bent as gets there soonest, the
+        bend searched for the first intercept and kept for the next (they move the target by millimetres)."""
         bx, by = self.cfg.belt.pick_x, self.cfg.belt.pick_y
         c = self.cc
         belt, t_stop = held or self.hold(t, now)  # held: hold(t, now), already worked out
         arrive = t_leave + 1.5
-        total_plan = 0.0
+        # The belt's valve waits on the search where the stop for this target falls due during it.
+        bend = bend and (t_stop is None or t_stop > now + c.bend_s)
+        total_plan, shape, searched = 0.0, None, not bend
         for _ in range(c.intercept_iterations):
             pred = self.tracks.predict(t.ident, arrive, belt)
             if pred.position_sigma > c.max_sigma:
@@ -140,17 +149,20 @@ class Targets:
                 raise Refused("outside the pick zone")
             xyz = np.array([pred.xy[0], pred.xy[1], pred.z])
             grasp = layout.grasp_pose(pred.yaw, xyz)
-            traj, ps = self.approach(q_from, grasp)
+            traj, ps, shape = self.approach(q_from, grasp, shape, search=not searched)
+            searched = True
             total_plan += ps
             arrive = t_leave + traj.duration
         length = t.stem_length if math.isfinite(t.stem_length) else self.cfg.insertion.grip_to_stem_end
         return Choice(t, traj, total_plan, length, xyz, q_from, t_leave,
-                      t_stop if t_stop is not None and t_stop < arrive else None, now)
+                      t_stop if t_stop is not None and t_stop < arrive else None, now, bool(bend))
 
-    def approach(self, q_from: np.ndarray, grasp: np.ndarray) -> tuple[JointTrajectory, float]:
+    def approach(self, q_from: np.ndarray, grasp: np.ndarray, bend: np.ndarray | None = None,
+                 search: bool = False) -> tuple[JointTrajectory, float, np.ndarray | None]:
         """From the insertion pose up along the stem (from an empty grasp straight up), over the target and down
         to the grasp pose; through higher via points where the direct ones would touch the belt (the wrist
-        turns over on the way)."""
+        turns over on the way). (trajectory, compute s, the bend used): `bend` given, or with `search` the one
+        that gets through the first clear via points soonest."""
         c, err = self.cc, None
         pose_from = fk(self.model, q_from)
         # Up along the stem of the cutting just stuck; straight up from the belt where the jaws closed on nothing.
@@ -163,8 +175,13 @@ class Targets:
             try:
                 q_r = self.motion.q(retract, q_from)
                 q_above = self.motion.q(above, q_r)
-                q_g = self.motion.q(grasp, q_above)
-                return self.motion.plan(np.array([q_from, q_r, q_above, q_g]), fallback=clear == CLEARANCES[-1])
+                w = np.array([q_from, q_r, q_above, self.motion.q(grasp, q_above)])
+                t0 = time.perf_counter()
+                if search:
+                    bend = self.motion.bend(w)
+                searched = time.perf_counter() - t0
+                traj, ps = self.motion.plan(w, fallback=clear == CLEARANCES[-1], bend=bend)
+                return traj, ps + searched, bend
             except Collision as e:
                 err = e
         raise err

@@ -29,8 +29,8 @@ RANKED = 3  # clear candidates kept; the first is nearly always planned clear fr
 # m: turns ranked for a stem this much longer or shorter still rank the same (the jaws know it better once closed)
 RANKED_LENGTH = 0.005
 
-# (cell, inclination, stem length) the ranking was made for, and its (turn, clearance) pairs, best first.
-Ranked = tuple[tuple[int, float, float], list[tuple[float, float]]]
+# (cell, inclination, stem length) the ranking was made for, and its (turn, clearance, bend) candidates, best first.
+Ranked = tuple[tuple[int, float, float], list[tuple[float, float, np.ndarray | None]]]
 
 
 class Transfers:
@@ -78,9 +78,11 @@ class Transfers:
         q_a = self.motion.q(above, q_l)
         return np.array([q, q_l, q_a, self.motion.q(ins, q_a)])
 
-    def rank(self, q: np.ndarray, cell: int, stem_length: float, alpha: float) -> list[tuple[float, float]]:
-        """The first few (turn, clearance) pairs for the transfer from q into the cell at inclination alpha,
-        fastest first, whose path (timed roughly) stays clear of the cell."""
+    def rank(self, q: np.ndarray, cell: int, stem_length: float, alpha: float, bend: bool = False
+             ) -> list[tuple[float, float, np.ndarray | None]]:
+        """The first few (turn, clearance, bend) candidates for the transfer from q into the cell at inclination
+        alpha, fastest first, whose path (timed roughly) stays clear of the cell; with `bend`, the first's path
+        bent as gets there soonest (topp.bend, about a tenth of a second: while the arm goes for the cutting)."""
         cell_xyz, timed = self._cells[cell], []
         for turn in TURNS:
             if not self.motion.clear([_insertion_pose(self.cfg, cell_xyz, stem_length, alpha, 0.0, float(turn))], q):
@@ -98,9 +100,12 @@ class Transfers:
                 self.motion.geometry.check(rough)
             except Collision:
                 continue
-            out.append((turn, clear))
+            out.append((turn, clear, None))
             if len(out) == RANKED:
                 break
+        if bend and out:
+            turn, clear, _ = out[0]
+            out[0] = (turn, clear, self.motion.bend(self.waypoints(q, cell, stem_length, alpha, turn, clear)))
         return out
 
     def plan(self, q: np.ndarray, cell: int, stem_length: float, ranked: Ranked | None = None
@@ -113,14 +118,15 @@ class Transfers:
             same = (ranked is not None and ranked[0][:2] == (cell, alpha)
                     and abs(ranked[0][2] - stem_length) <= RANKED_LENGTH)
             turns = ranked[1] if same else self.rank(q, cell, stem_length, alpha)
-            tries = [(t, c, False) for t, c in turns]
+            tries = [(t, c, False, b) for t, c, b in turns]
             if self.motion.clear([_insertion_pose(self.cfg, self._cells[cell], stem_length, alpha, 0.0)], q):
                 last = CLEARANCES[-1]
-                tries += [(0.0, c, c == last) for c in CLEARANCES if (0.0, c) not in turns or c == last]
-            for turn, clear, fallback in tries:
+                tries += [(0.0, c, c == last, None) for c in CLEARANCES
+                          if not any((t, k) == (0.0, c) for t, k, _ in turns) or c == last]
+            for turn, clear, fallback, bend in tries:
                 try:
                     w = self.waypoints(q, cell, stem_length, alpha, turn, clear)
-                    traj, ps = self.motion.plan(w, fallback=fallback)
+                    traj, ps = self.motion.plan(w, fallback=fallback, bend=bend)
                     return traj, ps, alpha, turn
                 except PlanningError as e:  # a Collision, IK out of reach or limits, or no planner reaching it
                     log.info("transfer to cell %d at %.0f°, turned %.0f°: %s", cell, math.degrees(alpha),

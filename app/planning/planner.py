@@ -68,7 +68,8 @@ def conventional_times(model: ArmModel, w: np.ndarray, limits: Limits) -> np.nda
 
 
 def plan(model: ArmModel, waypoints: np.ndarray, method: str = "pso", limits: Limits | None = None,
-         settings: pso.SwarmSettings | None = None) -> Plan:
+         settings: pso.SwarmSettings | None = None, bend: np.ndarray | None = None) -> Plan:
+    """bend: the time-optimal path's between its via points (topp.bend); the other methods have fixed paths."""
     limits = Limits.of(model) if limits is None else limits
     w = poly353.validate(model, waypoints, limits)
     if method not in METHODS:
@@ -89,7 +90,7 @@ def plan(model: ArmModel, waypoints: np.ndarray, method: str = "pso", limits: Li
     elif method == "conventional":
         _, traj = poly353.stretch_for_tcp(model, w, conventional_times(model, w, limits), limits)
     elif method == "topp":
-        traj = topp.plan(model, w, limits)
+        traj = topp.plan(model, w, limits, bend=bend)
     else:
         traj = ruckig_backend.plan(model, w, limits)
     _check_range(model, traj)
@@ -132,13 +133,18 @@ def check(model: ArmModel, traj: JointTrajectory, waypoints: np.ndarray, limits:
 
 
 def plan_clear(model: ArmModel, waypoints: np.ndarray, methods: list[str],
-               check: Callable[[JointTrajectory], None]) -> tuple[JointTrajectory, float]:
+               check: Callable[[JointTrajectory], None], bend: np.ndarray | None = None
+               ) -> tuple[JointTrajectory, float]:
     """The first of `methods` whose trajectory through the waypoints passes `check` (which raises Collision):
-    (trajectory, compute s of every try); the last PlanningError where none does."""
+    (trajectory, compute s of every try); the last PlanningError where none does. With a bend, the time-optimal
+    path bent so first, then as the methods come."""
     total, err = 0.0, None
-    for m in methods:
+    tries = [(m, None) for m in methods]
+    if bend is not None and CellPlanner.TOPP in methods:
+        tries.insert(0, (CellPlanner.TOPP, bend))
+    for m, b in tries:
         try:
-            p = plan(model, waypoints, m)
+            p = plan(model, waypoints, m, bend=b)
         except PlanningError as e:
             # The 3-5-3 overshoots a joint's range here (ruckig keeps positions inside by construction),
             # or a path stalls for the path timing: the next method may still get there.

@@ -40,16 +40,29 @@ MARGIN = 0.995  # the profile's share of the acceleration limit, for the error b
 # there (slower, and off the retract's axis by up to 10 mm within 20 mm of the ends); at 0.75 the path stays within
 # 3 mm of the axis there and the legs of a tray are 8 % shorter than chordal.
 KNOT_EXPONENT = 0.75
+# The bend's search (`bend`): rough timings it may take (60: 4 % off a leg on average, 200: 4.4 %) and the first
+# step of each joint's offset (rad).
+BEND_EVALS = 60
+BEND_SIMPLEX = 0.15
 
 
 @dataclass(frozen=True)
 class Path:
-    """A joint path q(s): a cubic spline through the waypoints, s about the joint-space chord length (rad)."""
+    """A joint path q(s): a cubic spline through the waypoints, s about the joint-space chord length (rad).
+    `ends`: the knots where the waypoints lie (a bend adds one between the two via points that is none)."""
 
     spline: CubicSpline
+    ends: tuple[int, ...] = ()
 
     @classmethod
-    def through(cls, waypoints: np.ndarray) -> Path:
+    def through(cls, waypoints: np.ndarray, bend: np.ndarray | None = None) -> Path:
+        """bend (6,): the path between the two via points drawn through their midpoint moved by it (rad)."""
+        waypoints = np.asarray(waypoints, dtype=float)
+        ends = tuple(range(len(waypoints)))
+        if bend is not None and len(waypoints) == 4:
+            mid = 0.5 * (waypoints[1] + waypoints[2]) + np.asarray(bend, dtype=float)
+            waypoints = np.vstack([waypoints[:2], mid, waypoints[2:]])
+            ends = (0, 1, 3, 4)
         steps = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
         same = np.flatnonzero(steps <= 1e-9 * max(float(steps.sum()), 1e-300))
         if same.size:
@@ -61,7 +74,7 @@ class Path:
         # detour costs time; scaled back to the chord's total so s keeps its units for the grid.
         knots = np.concatenate([[0.0], np.cumsum(steps**KNOT_EXPONENT)])
         knots *= float(steps.sum()) / float(knots[-1])
-        return cls(CubicSpline(knots, waypoints, bc_type="natural", axis=0))
+        return cls(CubicSpline(knots, waypoints, bc_type="natural", axis=0), ends)
 
     @property
     def length(self) -> float:
@@ -172,7 +185,7 @@ class RetimedSegment:
 
 def retime(model: ArmModel, path: Path, limits: Limits, step: float = STEP) -> JointTrajectory:
     """The path, time-optimal under the limits on a grid of about `step`, at rest at both ends: one segment
-    per spline piece, so the trajectory's segment starts are the times it passes the waypoints."""
+    per pair of waypoints, so the trajectory's segment starts are the times it passes them."""
     knots = path.spline.x
     pieces = [np.linspace(a, b, max(int(np.ceil((b - a) / step)), 2) + 1)
               for a, b in zip(knots[:-1], knots[1:], strict=True)]
@@ -180,7 +193,8 @@ def retime(model: ArmModel, path: Path, limits: Limits, step: float = STEP) -> J
     q, dq, ddq = path.sample(s)
     gain = np.linalg.norm(tool_velocity_batch(model, q, dq), axis=1)
     prof = profile(s, dq, ddq, gain, limits)
-    ends = np.cumsum([0] + [p.size - 1 for p in pieces])
+    at = np.cumsum([0] + [p.size - 1 for p in pieces])
+    ends = at[list(path.ends)] if path.ends else at
     segs = []
     for i0, i1 in zip(ends[:-1], ends[1:], strict=True):
         part = Profile(prof.s[i0:i1 + 1], prof.sd[i0:i1 + 1], prof.u[i0:i1], prof.t[i0:i1 + 1] - prof.t[i0])
@@ -188,23 +202,49 @@ def retime(model: ArmModel, path: Path, limits: Limits, step: float = STEP) -> J
     return JointTrajectory(tuple(segs))
 
 
-def rough(model: ArmModel, waypoints: np.ndarray, limits: Limits | None = None, step: float = 0.05
-          ) -> JointTrajectory:
+def rough(model: ArmModel, waypoints: np.ndarray, limits: Limits | None = None, step: float = 0.05,
+          bend: np.ndarray | None = None) -> JointTrajectory:
     """The motion `plan` gives through the waypoints, on a coarser grid: its path is the same, its duration
     within about 0.1 % of it, at a ninth of the cost; for ranking candidate paths, not for streaming.
     ValueError where the path stalls."""
     limits = Limits.of(model) if limits is None else limits
     inner = Limits(limits.velocity, limits.acceleration * MARGIN, limits.tcp_speed)
-    return retime(model, Path.through(np.asarray(waypoints, dtype=float)), inner, step)
+    return retime(model, Path.through(np.asarray(waypoints, dtype=float), bend), inner, step)
+
+
+def bend(model: ArmModel, waypoints: np.ndarray, limits: Limits | None = None, evals: int = BEND_EVALS
+         ) -> np.ndarray | None:
+    """The bend (Path.through) of the path between the two via points that gets through the four waypoints
+    soonest, by Nelder–Mead on the rough timing from the unbent path; None where no bend found is faster.
+
+    The via points fix where the jaws leave and arrive along their axes; between them the spline through the
+    four points is only one of many paths, and rarely the fastest: the joints' limits and the TCP's bind in
+    different places along it. One knot more, placed by its timing, takes 4 % off a leg on average."""
+    from scipy.optimize import minimize
+
+    w = np.asarray(waypoints, dtype=float)
+
+    def duration(d: np.ndarray) -> float:
+        try:
+            return rough(model, w, limits, bend=d).duration
+        except (NoPath, ValueError):
+            return math.inf
+
+    plain = duration(np.zeros(6))
+    if not math.isfinite(plain):
+        return None
+    best = minimize(duration, np.zeros(6), method="Nelder-Mead",
+                    options={"maxfev": evals, "initial_simplex": np.vstack([np.zeros(6), BEND_SIMPLEX * np.eye(6)])})
+    return np.asarray(best.x) if best.fun < plain - 1e-3 else None
 
 
 def plan(model: ArmModel, waypoints: np.ndarray, limits: Limits | None = None,
-         rate: float = 1000.0) -> JointTrajectory:
-    """The fastest motion along the spline through the 4 waypoints, at rest at both ends, within every
-    limit at `rate` Hz."""
+         rate: float = 1000.0, bend: np.ndarray | None = None) -> JointTrajectory:
+    """The fastest motion along the spline through the 4 waypoints (bent between the via points by `bend`),
+    at rest at both ends, within every limit at `rate` Hz."""
     limits = Limits.of(model) if limits is None else limits
     w = poly353.validate(model, waypoints, limits)
-    path = Path.through(w)
+    path = Path.through(w, bend)
     share = np.array([1.0, MARGIN, 1.0])  # of the velocity, acceleration and TCP speed limits
     for _ in range(5):
         inner = Limits(limits.velocity * share[0], limits.acceleration * share[1], limits.tcp_speed * share[2])
