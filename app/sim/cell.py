@@ -155,6 +155,7 @@ class TwinRun:
         if self.world is not None:
             planted = {r["ident"] for r in self.plant.results}
             rep["grading"] = grading_figures(self.world.unfit, planted, self.world.fell, self.fates)
+            rep["feed"] = feed_figures(self.world.fed, len(self.world.unfit), self.sc.feed_gap, self.cfg.belt.speed)
         rep["composition"] = "threaded" if self.threaded else "lockstep"
         if self.threaded:
             rep["frames_kept"] = self.plant.source.kept()  # of the camera's, by the perception thread
@@ -162,6 +163,16 @@ class TwinRun:
 
     def close(self) -> None:
         self.scheduler.close()
+
+
+def feed_figures(laid: int, unfit: int, gap: tuple[float, float], speed: float) -> dict:
+    """What the twin's feeder supplied: cuttings laid and unfit (its truth: laid so, or touching another as laid),
+    the belt's seconds at full speed per cutting laid (the mean gap over its speed) and per fit one: the feed's
+    own bound on cycle_s, which no cell can beat however it moves, since the feeder lays nothing while the belt
+    stands."""
+    laid_s = 0.5 * (gap[0] + gap[1]) / speed
+    fit = laid - unfit
+    return {"laid": laid, "unfit": unfit, "laid_s": laid_s, "fit_s": laid_s * laid / fit if fit > 0 else math.inf}
 
 
 # The twin's kinds of unfit cutting, per reason grading gives (app.cell.grading.REASONS).

@@ -1,0 +1,44 @@
+"""python -m app bench feed: the twin's feeder alone, its belt never stopped: how often it lays a cutting and a fit
+one, the pace no cell on that feed can beat (the feeder lays nothing while the belt stands). One JSON object."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+
+import numpy as np
+
+from app import config
+from app.sim import cell
+from app.sim.world import World, WorldConfig
+
+
+def main(argv: list[str], config_path: str | None = None) -> int:
+    p = argparse.ArgumentParser(prog="app bench feed")
+    p.add_argument("--seconds", type=float, default=300.0, help="of belt at full speed per seed (default 300)")
+    p.add_argument("--seeds", type=int, default=8)
+    p.add_argument("--disordered", action="store_true")
+    p.add_argument("--unfit", type=float, default=cell.SimConfig.unfit, metavar="SHARE")
+    args = p.parse_args(argv)
+    if args.seconds <= 0 or args.seeds < 1:
+        p.error("--seconds must be positive and --seeds at least 1")
+    cfg = config.load(config_path)
+    sc = cell.SimConfig()
+    shares = []
+    for seed in range(args.seeds):
+        wc = WorldConfig(belt_speed=cfg.belt.speed, belt_ramp_s=cfg.belt.ramp_s, disordered=args.disordered,
+                         feed_gap=sc.feed_gap, unfit=args.unfit)
+        w = World(cfg, wc, np.random.default_rng(seed + 1))
+        w.feed(1_000_000)
+        w.set_belt(0.0, True)
+        w.advance(args.seconds)
+        shares.append((w.fed, len(w.unfit)))
+    laid, unfit = sum(n for n, _ in shares), sum(u for _, u in shares)
+    f = cell.feed_figures(laid, unfit, sc.feed_gap, cfg.belt.speed)
+    f["unfit_share"] = unfit / laid if laid else None
+    f["unfit_share_min"] = min(u / n for n, u in shares)
+    f["unfit_share_max"] = max(u / n for n, u in shares)
+    f["laid_s_measured"] = statistics.median(args.seconds / n for n, _ in shares)
+    print(json.dumps(f))
+    return 0
