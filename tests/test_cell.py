@@ -49,6 +49,7 @@ def test_the_feed_bounds_the_pace_by_what_it_lays_fit():
     f = cell.feed_figures(10, 3, (0.08, 0.16), 0.05)
     assert f["laid_s"] == pytest.approx(2.4) and f["fit_s"] == pytest.approx(2.4 / 0.7)
     assert cell.feed_figures(4, 4, (0.08, 0.16), 0.05)["fit_s"] == math.inf
+    assert cell.feed_figures(4, 0, (0.08, 0.16), 0.0)["fit_s"] is None  # a standing belt, stocked by hand
 
 
 def test_the_same_seed_gives_the_same_report(short_run, detector, tmp_path):

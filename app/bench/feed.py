@@ -24,6 +24,8 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     if args.seconds <= 0 or args.seeds < 1:
         p.error("--seconds must be positive and --seeds at least 1")
     cfg = config.load(config_path)
+    if cfg.belt.speed <= 0:
+        p.error("[layout.belt] speed is 0: the feeder lays by the belt's travel, and a standing belt has none")
     sc = cell.SimConfig()
     shares = []
     for seed in range(args.seeds):

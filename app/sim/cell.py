@@ -169,7 +169,9 @@ def feed_figures(laid: int, unfit: int, gap: tuple[float, float], speed: float) 
     """What the twin's feeder supplied: cuttings laid and unfit (its truth: laid so, or touching another as laid),
     the belt's seconds at full speed per cutting laid (the mean gap over its speed) and per fit one: the feed's
     own bound on cycle_s, which no cell can beat however it moves, since the feeder lays nothing while the belt
-    stands."""
+    stands. A belt that never runs (speed 0: a person lays each cutting in the pick zone) has neither (None)."""
+    if speed <= 0:
+        return {"laid": laid, "unfit": unfit, "laid_s": None, "fit_s": None}
     laid_s = 0.5 * (gap[0] + gap[1]) / speed
     fit = laid - unfit
     return {"laid": laid, "unfit": unfit, "laid_s": laid_s, "fit_s": laid_s * laid / fit if fit > 0 else math.inf}
