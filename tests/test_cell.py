@@ -40,16 +40,16 @@ def test_a_short_run_sticks_its_cuttings(short_run):
     for key in ("cycle_s", "grasp_s", "insert_s", "other_s", "grasp_err_mm", "insert_err_mm", "depth_ok_pct",
                 "vertical_ok_pct", "missed_pct", "damage_pct", "per_hour", "lower_bound_s", "planted"):
         assert key in rep
-    assert rep["feed"]["laid"] >= rep["handled"] and rep["feed"]["fit_s"] >= rep["feed"]["laid_s"]
+    assert rep["feed"]["laid"] >= rep["handled"] and rep["feed"]["fit_s"] >= rep["feed"]["lay_s"]
 
 
 def test_the_feed_bounds_the_pace_by_what_it_lays_fit():
-    # A feeder laying a cutting every 12 cm on average onto a belt of 5 cm/s lays one every 2.4 s while the belt
-    # runs; where 3 of 10 are unfit, a fit one every 2.4 / 0.7 s: no cell sticks faster than that.
-    f = cell.feed_figures(10, 3, (0.08, 0.16), 0.05)
-    assert f["laid_s"] == pytest.approx(2.4) and f["fit_s"] == pytest.approx(2.4 / 0.7)
-    assert cell.feed_figures(4, 4, (0.08, 0.16), 0.05)["fit_s"] == math.inf
-    assert cell.feed_figures(4, 0, (0.08, 0.16), 0.0)["fit_s"] is None  # a standing belt, stocked by hand
+    # A feeder laying every 12 cm on average onto a belt of 5 cm/s lays every 2.4 s while the belt runs; 10 lays
+    # (one of them a crossed pair: 11 cuttings), 4 of the cuttings unfit: a fit one every 2.4 · 10 / 7 s at best.
+    f = cell.feed_figures(11, 4, 10, (0.08, 0.16), 0.05)
+    assert f["lay_s"] == pytest.approx(2.4) and f["fit_s"] == pytest.approx(2.4 * 10 / 7)
+    assert cell.feed_figures(4, 4, 4, (0.08, 0.16), 0.05)["fit_s"] == math.inf
+    assert cell.feed_figures(4, 0, 4, (0.08, 0.16), 0.0)["fit_s"] is None  # a standing belt, stocked by hand
 
 
 def test_the_same_seed_gives_the_same_report(short_run, detector, tmp_path):

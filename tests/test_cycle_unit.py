@@ -192,17 +192,22 @@ def test_the_next_approach_is_bent_while_the_arm_is_busy_unless_the_belt_must_st
     # step, which switches the belt's valve, waits on that search, so where the stop that holds the target falls
     # due within it the approach is planned unbent and the stop goes out on time.
     cycle, fake, tracks, book = rig
+    searches = []
+    search = cycle.motion.bend
+    cycle.motion.bend = lambda w: searches.append(w) or search(w)
     tracks._tracks[1] = replace(tracks._tracks[1], xy=tracks._tracks[0].xy - [0.04, 0.03])  # the next one near
     cycle.start(0.0)
     _run(cycle, fake, 0.0, lambda: cycle.phase == Phase.TRANSFER)
-    assert cycle._next is not None and cycle._next.bent, cycle.targets.refused
+    assert cycle._next is not None and cycle._next.bend, cycle.targets.refused
+    assert len(searches) == 2  # the transfer's, while the arm went for the cutting, and the next approach's
     (t,) = tracks.tracks()
     now, cc = cycle._now, cycle.cc
     belt = tracks.belt.copy()
     soon = now + 0.5 * cc.bend_s
     belt.command(soon, False)
-    choice = cycle.targets.intercept(t, fake.q, now + 1.5, now, (belt, soon), bend=True)
-    assert not choice.bent
+    cycle.targets.intercept(t, fake.q, now + 1.5, now, (belt, soon), bend=True)
+    assert len(searches) == 2
     later = tracks.belt.copy()
     later.command(now + 2 * cc.bend_s, False)
-    assert cycle.targets.intercept(t, fake.q, now + 1.5, now, (later, now + 2 * cc.bend_s), bend=True).bent
+    cycle.targets.intercept(t, fake.q, now + 1.5, now, (later, now + 2 * cc.bend_s), bend=True)
+    assert len(searches) == 3

@@ -35,12 +35,12 @@ def main(argv: list[str], config_path: str | None = None) -> int:
         w.feed(1_000_000)
         w.set_belt(0.0, True)
         w.advance(args.seconds)
-        shares.append((w.fed, len(w.unfit)))
-    laid, unfit = sum(n for n, _ in shares), sum(u for _, u in shares)
-    f = cell.feed_figures(laid, unfit, sc.feed_gap, cfg.belt.speed)
+        shares.append((w.fed, len(w.unfit), w.lays))
+    laid, unfit, lays = (sum(r[k] for r in shares) for k in range(3))
+    f = cell.feed_figures(laid, unfit, lays, sc.feed_gap, cfg.belt.speed)
     f["unfit_share"] = unfit / laid if laid else None
-    f["unfit_share_min"] = min(u / n for n, u in shares)
-    f["unfit_share_max"] = max(u / n for n, u in shares)
-    f["laid_s_measured"] = statistics.median(args.seconds / n for n, _ in shares)
+    f["unfit_share_min"] = min(u / n for n, u, _ in shares)
+    f["unfit_share_max"] = max(u / n for n, u, _ in shares)
+    f["lay_s_measured"] = statistics.median(args.seconds / k for _, _, k in shares)
     print(json.dumps(f))
     return 0

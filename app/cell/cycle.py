@@ -547,7 +547,7 @@ class Cycle:
                                "arrive_s": now + nxt.traj.duration, "stem_length": nxt.stem_length,
                                # what the choice was made from, for a replay to ask it again
                                "leave_s": nxt.t_leave, "q_from": nxt.q_from.tolist(), "tracks_stamp": t.stamp,
-                               "chosen_s": nxt.t_chosen, "bent": nxt.bent})
+                               "chosen_s": nxt.t_chosen, "bend": nxt.bend})
 
     def _grasped(self, now: float) -> None:
         rec = self._cur

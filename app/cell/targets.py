@@ -43,7 +43,7 @@ class Choice:
     # the belt is not run any more.
     belt_stop: float | None = None
     t_chosen: float = math.nan  # when the choice was made (what the belt had been told by then counts)
-    bent: bool = False  # chosen with its path's bend searched (topp.bend)
+    bend: bool = False  # chosen with a bend of its path asked for (choose's `bend`, what a replay asks again)
 
 
 # What the report counts a refused cutting under, per kind of planning failure: one name per kind, not a
@@ -125,6 +125,7 @@ class Targets:
             try:
                 return self.intercept(t, q_from, t_leave, now, held, bend)
             except PlanningError as e:  # out of the zone, uncertain, out of reach or limits, no clear way
+                bend = False  # one search a choice: the step that switches the belt's valve waits on it
                 self.refused[t.ident] = _reason(e)
                 log.debug("track %d refused: %s", t.ident, e)
         return None
@@ -139,7 +140,7 @@ class Targets:
         belt, t_stop = held or self.hold(t, now)  # held: hold(t, now), already worked out
         arrive = t_leave + 1.5
         # The belt's valve waits on the search where the stop for this target falls due during it.
-        bend = bend and (t_stop is None or t_stop > now + c.bend_s)
+        asked, bend = bend, bend and (t_stop is None or t_stop > now + c.bend_s)
         total_plan, shape, searched = 0.0, None, not bend
         for _ in range(c.intercept_iterations):
             pred = self.tracks.predict(t.ident, arrive, belt)
@@ -155,15 +156,16 @@ class Targets:
             arrive = t_leave + traj.duration
         length = t.stem_length if math.isfinite(t.stem_length) else self.cfg.insertion.grip_to_stem_end
         return Choice(t, traj, total_plan, length, xyz, q_from, t_leave,
-                      t_stop if t_stop is not None and t_stop < arrive else None, now, bool(bend))
+                      t_stop if t_stop is not None and t_stop < arrive else None, now, asked)
 
-    def approach(self, q_from: np.ndarray, grasp: np.ndarray, bend: np.ndarray | None = None,
-                 search: bool = False) -> tuple[JointTrajectory, float, np.ndarray | None]:
+    def approach(self, q_from: np.ndarray, grasp: np.ndarray, bend: tuple[float, np.ndarray | None] | None = None,
+                 search: bool = False) -> tuple[JointTrajectory, float, tuple[float, np.ndarray | None]]:
         """From the insertion pose up along the stem (from an empty grasp straight up), over the target and down
         to the grasp pose; through higher via points where the direct ones would touch the belt (the wrist
-        turns over on the way). (trajectory, compute s, the bend used): `bend` given, or with `search` the one
-        that gets through the first clear via points soonest."""
-        c, err = self.cc, None
+        turns over on the way). (trajectory, compute s, (clearance, bend) of its path): `bend` (clearance, bend)
+        from an approach to nearly the same place is used at that clearance only; with `search` the first via
+        points planned get the bend that gets through them soonest (one search)."""
+        c, err, spent = self.cc, None, 0.0
         pose_from = fk(self.model, q_from)
         # Up along the stem of the cutting just stuck; straight up from the belt where the jaws closed on nothing.
         up = pose_from[:3, 1] if pose_from[2, 1] > 0.5 else np.array([0.0, 0.0, 1.0])
@@ -176,12 +178,13 @@ class Targets:
                 q_r = self.motion.q(retract, q_from)
                 q_above = self.motion.q(above, q_r)
                 w = np.array([q_from, q_r, q_above, self.motion.q(grasp, q_above)])
-                t0 = time.perf_counter()
+                b = bend[1] if bend is not None and bend[0] == clear else None
                 if search:
-                    bend = self.motion.bend(w)
-                searched = time.perf_counter() - t0
-                traj, ps = self.motion.plan(w, fallback=clear == CLEARANCES[-1], bend=bend)
-                return traj, ps + searched, bend
+                    t0 = time.perf_counter()
+                    b, search = self.motion.bend(w), False
+                    spent += time.perf_counter() - t0
+                traj, ps = self.motion.plan(w, fallback=clear == CLEARANCES[-1], bend=b)
+                return traj, ps + spent, (clear, b)
             except Collision as e:
                 err = e
         raise err

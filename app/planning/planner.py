@@ -148,16 +148,16 @@ def plan_clear(model: ArmModel, waypoints: np.ndarray, methods: list[str],
         except PlanningError as e:
             # The 3-5-3 overshoots a joint's range here (ruckig keeps positions inside by construction),
             # or a path stalls for the path timing: the next method may still get there.
-            log.info("%s: %s", m, e)
-            err = err or e
+            log.info("%s%s: %s", m, " bent" if b is not None else "", e)
+            err = err if b is not None else err or e  # a refusal is the unbent paths' to name
             continue
         total += p.compute_s
         try:
             check(p.trajectory)
             return p.trajectory, total
         except Collision as e:
-            log.info("%s: %s", m, e)
-            err = e
+            log.info("%s%s: %s", m, " bent" if b is not None else "", e)
+            err = err if b is not None else e
     raise err or NoPath("no planner reached the waypoints")
 
 

@@ -66,7 +66,9 @@ class Path:
         steps = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
         same = np.flatnonzero(steps <= 1e-9 * max(float(steps.sum()), 1e-300))
         if same.size:
-            names = ["start"] + [f"via {k}" for k in range(1, len(waypoints) - 1)] + ["goal"]
+            names = ["start"] + [f"via {k}" for k in range(1, len(ends) - 1)] + ["goal"]
+            if len(ends) < len(waypoints):
+                names.insert(2, "the bend")
             i = int(same[0])
             raise NoPath(f"{names[i + 1]} is the same as {names[i]}: the path has no direction there")
         # Knots spaced by chord^KNOT_EXPONENT, not by chord: between a short rise and a long traverse the

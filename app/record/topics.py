@@ -71,7 +71,7 @@ JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
     TARGET: ("cuttage.Target", {"type": "object", "properties": {
         "stamp": _num, "track": {"type": "integer"}, "cell": {"type": ["integer", "null"]}, "xyz": _vec,
         "yaw": _num, "arrive_s": _num, "stem_length": _num, "leave_s": _num, "q_from": _vec,
-        "tracks_stamp": _num, "chosen_s": _num, "bent": {"type": "boolean"}}}),
+        "tracks_stamp": _num, "chosen_s": _num, "bend": {"type": "boolean"}}}),
     CUTTING: ("cuttage.CuttingRecord", {"type": "object", "properties": {
         "track": {"type": "integer"}, "cell": {"type": ["integer", "null"]}, "outcome": {"type": "string"},
         "target_xyz": _vec, "t_start": _num, "t_end": _num}}),

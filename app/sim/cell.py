@@ -155,7 +155,8 @@ class TwinRun:
         if self.world is not None:
             planted = {r["ident"] for r in self.plant.results}
             rep["grading"] = grading_figures(self.world.unfit, planted, self.world.fell, self.fates)
-            rep["feed"] = feed_figures(self.world.fed, len(self.world.unfit), self.sc.feed_gap, self.cfg.belt.speed)
+            w = self.world
+            rep["feed"] = feed_figures(w.fed, len(w.unfit), w.lays, self.sc.feed_gap, self.cfg.belt.speed)
         rep["composition"] = "threaded" if self.threaded else "lockstep"
         if self.threaded:
             rep["frames_kept"] = self.plant.source.kept()  # of the camera's, by the perception thread
@@ -165,16 +166,18 @@ class TwinRun:
         self.scheduler.close()
 
 
-def feed_figures(laid: int, unfit: int, gap: tuple[float, float], speed: float) -> dict:
-    """What the twin's feeder supplied: cuttings laid and unfit (its truth: laid so, or touching another as laid),
-    the belt's seconds at full speed per cutting laid (the mean gap over its speed) and per fit one: the feed's
-    own bound on cycle_s, which no cell can beat however it moves, since the feeder lays nothing while the belt
-    stands. A belt that never runs (speed 0: a person lays each cutting in the pick zone) has neither (None)."""
+def feed_figures(laid: int, unfit: int, lays: int, gap: tuple[float, float], speed: float) -> dict:
+    """What the twin's feeder supplied: cuttings laid, unfit (its truth: laid so, or touching another as laid) and
+    the times it laid (a crossed pair is two cuttings at once); the belt's seconds at full speed per lay (the mean
+    gap over its speed) and per fit cutting: in the long run no cell on this feed sticks fit cuttings faster, since
+    the feeder lays nothing while the belt stands. A belt that never runs (speed 0: a person lays each cutting in
+    the pick zone) has neither (None)."""
     if speed <= 0:
-        return {"laid": laid, "unfit": unfit, "laid_s": None, "fit_s": None}
-    laid_s = 0.5 * (gap[0] + gap[1]) / speed
+        return {"laid": laid, "unfit": unfit, "lays": lays, "lay_s": None, "fit_s": None}
+    lay_s = 0.5 * (gap[0] + gap[1]) / speed
     fit = laid - unfit
-    return {"laid": laid, "unfit": unfit, "laid_s": laid_s, "fit_s": laid_s * laid / fit if fit > 0 else math.inf}
+    return {"laid": laid, "unfit": unfit, "lays": lays, "lay_s": lay_s,
+            "fit_s": lay_s * lays / fit if fit > 0 else math.inf}
 
 
 # The twin's kinds of unfit cutting, per reason grading gives (app.cell.grading.REASONS).

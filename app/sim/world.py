@@ -85,6 +85,7 @@ class World:
     t: float = 0.0
     on_belt: list[Placed] = field(default_factory=list)
     fed: int = 0
+    lays: int = 0  # times the feeder laid: a crossed pair is two cuttings laid at once, one gap behind the last
     fell: set[int] = field(default_factory=set)  # idents of the cuttings that left the belt unstuck
     belt: BeltTimeline | None = None  # the belt as it moves (its valve's commands, its ramp); stopped at first
     belt_pos: float = 0.0  # m the belt has moved
@@ -175,6 +176,7 @@ class World:
             self._feed_left = max(0, self._feed_left - 1)
         if kind == "crossed":
             self.unfit.update({q.ident: "crossed" for q in laid})
+        self.lays += 1
         self._laid_at = when
 
     def _across(self, a: Placed, ident: int) -> Placed:
