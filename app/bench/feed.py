@@ -11,7 +11,8 @@ import numpy as np
 
 from app import config
 from app.sim import cell
-from app.sim.world import World, WorldConfig
+from app.sim.plant import world_config
+from app.sim.world import World
 
 
 def main(argv: list[str], config_path: str | None = None) -> int:
@@ -26,12 +27,10 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     cfg = config.load(config_path)
     if cfg.belt.speed <= 0:
         p.error("[layout.belt] speed is 0: the feeder lays by the belt's travel, and a standing belt has none")
-    sc = cell.SimConfig()
+    sc = cell.SimConfig(disordered=args.disordered, unfit=args.unfit)
     shares = []
     for seed in range(args.seeds):
-        wc = WorldConfig(belt_speed=cfg.belt.speed, belt_ramp_s=cfg.belt.ramp_s, disordered=args.disordered,
-                         feed_gap=sc.feed_gap, unfit=args.unfit)
-        w = World(cfg, wc, np.random.default_rng(seed + 1))
+        w = World(cfg, world_config(cfg, sc), np.random.default_rng(seed + 1))
         w.feed(1_000_000)
         w.set_belt(0.0, True)
         w.advance(args.seconds)

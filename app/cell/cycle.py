@@ -540,7 +540,7 @@ class Cycle:
         alpha = self.transfers.alpha[cell]
         self._ranked = ((cell, alpha, nxt.stem_length),
                         self.transfers.rank(nxt.traj.sample(nxt.traj.duration)[0], cell, nxt.stem_length, alpha,
-                                            bend=all(t > now + self.cc.bend_s for t, _ in self.belt.scheduled(now))))
+                                            bend=self.targets.quiet(self.belt, now)))
         self._cur.rank_s = time.perf_counter() - t0
         self.phase = Phase.APPROACH
         self.sink.target(now, {"track": t.ident, "cell": cell, "xyz": nxt.xyz.tolist(), "yaw": float(t.yaw),

@@ -16,6 +16,7 @@ from app.cell.grading import Grader, GradingConfig
 from app.cell.motion import Motion
 from app.config import CellConfig
 from app.kinematics.fk import fk
+from app.perception.belt import BeltTimeline
 from app.perception.tracker import TrackState
 from app.planning.collision import Collision
 from app.planning.errors import NoPath, OutOfLimits, PlanningError, Refused, Unreachable
@@ -85,6 +86,11 @@ class Targets:
         belt.command(t_stop, False)
         return belt, t_stop
 
+    def quiet(self, belt: BeltTimeline, now: float) -> bool:
+        """No belt switch falls due within cc.bend_s: a bend may be searched (the cycle's step that switches the
+        belt's valve waits on the search)."""
+        return all(t > now + self.cc.bend_s for t, _ in belt.scheduled(now))
+
     def choose(self, now: float, q_from: np.ndarray, t_leave: float, taken: set[int], bend: bool = False
                ) -> Choice | None:
         """The next target and its approach trajectory, leaving q_from at t_leave: the first confirmed,
@@ -139,8 +145,7 @@ class Targets:
         c = self.cc
         belt, t_stop = held or self.hold(t, now)  # held: hold(t, now), already worked out
         arrive = t_leave + 1.5
-        # The belt's valve waits on the search where the stop for this target falls due during it.
-        asked, bend = bend, bend and (t_stop is None or t_stop > now + c.bend_s)
+        asked, bend = bend, bend and self.quiet(belt, now)  # the belt as it runs with this target held
         total_plan, shape, searched = 0.0, None, not bend
         for _ in range(c.intercept_iterations):
             pred = self.tracks.predict(t.ident, arrive, belt)

@@ -139,25 +139,30 @@ def plan_clear(model: ArmModel, waypoints: np.ndarray, methods: list[str],
     (trajectory, compute s of every try); the last PlanningError where none does. With a bend, the time-optimal
     path bent so first, then as the methods come."""
     total, err = 0.0, None
-    tries = [(m, None) for m in methods]
     if bend is not None and CellPlanner.TOPP in methods:
-        tries.insert(0, (CellPlanner.TOPP, bend))
-    for m, b in tries:
+        try:  # a bent path that fails names no refusal: the unbent paths' failure does
+            p = plan(model, waypoints, CellPlanner.TOPP, bend=bend)
+            total += p.compute_s
+            check(p.trajectory)
+            return p.trajectory, total
+        except PlanningError as e:
+            log.info("topp bent: %s", e)
+    for m in methods:
         try:
-            p = plan(model, waypoints, m, bend=b)
+            p = plan(model, waypoints, m)
         except PlanningError as e:
             # The 3-5-3 overshoots a joint's range here (ruckig keeps positions inside by construction),
             # or a path stalls for the path timing: the next method may still get there.
-            log.info("%s%s: %s", m, " bent" if b is not None else "", e)
-            err = err if b is not None else err or e  # a refusal is the unbent paths' to name
+            log.info("%s: %s", m, e)
+            err = err or e
             continue
         total += p.compute_s
         try:
             check(p.trajectory)
             return p.trajectory, total
         except Collision as e:
-            log.info("%s%s: %s", m, " bent" if b is not None else "", e)
-            err = err if b is not None else e
+            log.info("%s: %s", m, e)
+            err = e
     raise err or NoPath("no planner reached the waypoints")
 
 

@@ -181,6 +181,13 @@ class TwinCamera:
         self._closed.set()
 
 
+def world_config(cfg: CellConfig, sc: SimConfig) -> WorldConfig:
+    """The twin's world for a run: the cell's belt, the run's feed and its mishaps."""
+    return WorldConfig(belt_speed=cfg.belt.speed, belt_ramp_s=cfg.belt.ramp_s, disordered=sc.disordered,
+                       drop_probability=sc.drop_probability, nudge_probability=sc.nudge_probability,
+                       feed_gap=sc.feed_gap, unfit=sc.unfit, variety=sc.variety)
+
+
 class TwinPlant:
     """The drives, I/O node, camera and world of the twin; the parts the assembly is built from."""
 
@@ -194,10 +201,7 @@ class TwinPlant:
             raise ValueError('the twin has its valves on a CiA 401 node: valves.backend = "canopen"')
         self.model = ArmModel.from_config(cfg)
         self.scale = self.control.bus.scale
-        wc = WorldConfig(belt_speed=cfg.belt.speed, belt_ramp_s=cfg.belt.ramp_s, disordered=sc.disordered,
-                         drop_probability=sc.drop_probability, nudge_probability=sc.nudge_probability,
-                         feed_gap=sc.feed_gap, unfit=sc.unfit, variety=sc.variety)
-        self.world = World(cfg, wc, np.random.default_rng(sc.seed + 1))
+        self.world = World(cfg, world_config(cfg, sc), np.random.default_rng(sc.seed + 1))
         # The belt already carries cuttings up to just before the pick zone, as on a line that runs.
         self.world.prefill(cfg.belt.pick_x[0] - 0.02)
         self.world.feed(sc.cuttings * 3)
