@@ -205,6 +205,7 @@ def _arm(r: Reader) -> ArmConfig:
 # shipped file itself, so a key it does not name, a typo among them, is refused rather than ignored.
 OPTIONAL_KEYS = {
     "bus": ("emcy_warnings",),
+    "control": ("host_timeout",),
     "bus.drives": ("eds",),
     "camera": ("calibration", "handeye", "registration"),
     "service": ("weights", "socket_group"),

@@ -85,6 +85,7 @@ class RealTime:
         if self._boost and self._boosted is None:
             self._boosted = threading.get_ident()
             boost("cell")
+        self.loop.host_alive()  # the stream's host watchdog: a cell thread that stops here stops the arm
         now = time.monotonic()
         if self.perception.error and not self._camera_fault:
             self._camera_fault = True
@@ -184,6 +185,7 @@ class Lockstep:
             _, frame = self._pending.pop(0)
             self.cell.observe(self.cell.pipeline.process(frame))
         self._cycle(t)
+        self.loop.host_alive()
         self.cell.step(t)
         self.t = round(t + self.period, 9)
 

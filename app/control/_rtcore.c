@@ -3,9 +3,16 @@
  *
  * Each period (absolute-time sleeps on CLOCK_MONOTONIC, SCHED_FIFO where allowed): drain the descriptor
  * (TPDOs, heartbeats, EMCY, error frames; every other frame goes to the pass-through queue), check every fault
- * source, compute and check the setpoints (hold, the buffer Python sampled ahead, the stop ramp), send the
- * RPDOs, SYNC, our heartbeat and the valve outputs, then the frames Python queued (SDO, NMT). A late period is
+ * source, compute and check the setpoints (hold, the buffer Python sampled ahead, the stop ramp), send SYNC,
+ * then the RPDOs, our heartbeat and the valve outputs, then a bounded share of the frames Python queued (SDO,
+ * NMT). SYNC goes first so that no controller sending by ID priority (SYNC 0x080 before RPDOs 0x20x) can put it
+ * behind the setpoints: the RPDOs sent after SYNC k, inside the synchronous window (0x1007), are the targets
+ * the drives latch at SYNC k+1, so a setpoint reaches a drive one period after it is computed. A late period is
  * not made up: the next SYNC is never sooner than one period after the last.
+ *
+ * The core supervises its host too: once the cell has called in (rt_host_alive, every step of the cell), a
+ * silence longer than host_timeout is a fault and the controlled stop runs with the valves safe, rather than
+ * the buffered motion playing on with the valves as last set.
  *
  * Python (app/control/rtcore.py, through ctypes, which releases the GIL for every call) hands in commands and
  * trajectories and reads a status snapshot; every call takes the core's mutex (priority inheritance) for a
@@ -16,6 +23,7 @@
  */
 #define _GNU_SOURCE
 #include <errno.h>
+#include <fcntl.h>
 #include <math.h>
 #include <poll.h>
 #include <pthread.h>
@@ -27,6 +35,7 @@
 #include <string.h>
 #include <sys/mman.h>
 #include <sys/socket.h>
+#include <sys/uio.h>
 #include <time.h>
 #include <unistd.h>
 
@@ -42,13 +51,23 @@
 #define TIMING_RING 65536
 #define MISS_RING 65536
 #define MAX_FRAMES_PER_POLL 256
-#define FEEDBACK_DELAY 2
+#define FEEDBACK_DELAY 3   /* SYNC k, RPDO latched at SYNC k+1, sampled at SYNC k+2, read the cycle after */
+#define PASS_PER_CYCLE 8   /* pass-through frames sent a cycle at most: SDO never crowds out the next RPDOs */
+#define AGE_MAX 1000000000 /* age counters saturate here */
 #define TOLERANCE 1e-3
 
+#ifndef AF_CAN
+#define AF_CAN 29
+#endif
+#ifndef SO_TIMESTAMPNS
+#define SO_TIMESTAMPNS 35
+#endif
 #define CAN_EFF_FLAG 0x80000000u
 #define CAN_RTR_FLAG 0x40000000u
 #define CAN_ERR_FLAG 0x20000000u
 #define CAN_ERR_BUSOFF 0x40u
+#define FRAME_SIZE 16      /* struct can_frame: anything else on the descriptor is not a classic CAN frame */
+#define SEND_RETRY_NS 50000 /* between tries of a send the transmit queue refused (EAGAIN, ENOBUFS) */
 
 /* CiA 402 */
 #define CW_DISABLE_VOLTAGE 0x0000
@@ -64,7 +83,7 @@ enum { ST_NOT_READY, ST_SWITCH_ON_DISABLED, ST_READY, ST_SWITCHED_ON, ST_OPERATI
 /* The order of app.control.loop.Mode and app.control.supervisor.FaultKind (rtcore.py maps them). */
 enum { M_DISABLED, M_ENABLING, M_HOLDING, M_MOVING, M_STOPPING, M_FAULTED, M_DISABLING };
 enum { F_NONE, F_STOP_REQUEST, F_ESTOP, F_DRIVE_FAULT, F_EMCY, F_HEARTBEAT, F_FEEDBACK_LOST, F_FOLLOWING_ERROR,
-       F_MISSED_DEADLINES, F_BUS_OFF, F_INVALID_SETPOINT, F_ENABLE_TIMEOUT };
+       F_MISSED_DEADLINES, F_BUS_OFF, F_INVALID_SETPOINT, F_ENABLE_TIMEOUT, F_HOST_TIMEOUT };
 #define DRIVE_STOP(k) ((k) == F_MISSED_DEADLINES || (k) == F_BUS_OFF)
 
 struct frame { uint32_t id; uint8_t dlc; uint8_t pad[3]; uint8_t data[8]; }; /* Linux struct can_frame */
@@ -86,15 +105,18 @@ typedef struct {
     int32_t n_warnings;
     int32_t warnings[MAXWARN]; /* EMCY codes that are warnings when the error register is 0 */
     int32_t capacity;          /* samples a trajectory may have */
+    int64_t host_timeout_ns;   /* the longest the host may go without calling in, once it has */
 } rt_config;
 
 typedef struct {
     int32_t mode, fault_kind, also, running, rt_granted, died;
-    int64_t fault_cycle, fault_time_ns, cycle, missed, count, syncs, send_errors;
+    int64_t fault_cycle, fault_time_ns, cycle, missed, count, syncs, send_errors, tx_busy;
     double q_command[MAXJ], q_actual[MAXJ];
     int32_t statusword[MAXJ], feedback_age[MAXJ];
     int32_t outputs, inputs, inputs_age, nmt_state[MAXNODES];
     double bits;
+    int32_t mem_locked;        /* mlockall: 1 locked, 0 not asked yet, -errno refused */
+    int32_t closing;           /* a disable was asked: it is carried out whatever latches meanwhile */
     char fault_msg[256];
 } rt_status;
 
@@ -106,16 +128,25 @@ typedef struct {
     pthread_mutex_t mu;
     pthread_cond_t rx_cond;
     pthread_t thread;
-    volatile int stop;
+    int stop;                  /* __atomic: the thread's loop reads it without the lock */
     int thread_on;
     int seeded;                /* rt_seed has run: frames from here on are the cycle's (boot's are not faults) */
     int closed;                /* the descriptor let go: nothing touches it again */
+    int injectable;            /* the descriptor is no CAN_RAW socket: the twin's fault injection may run */
+    int stamped;               /* the descriptor gives each frame its arrival time (SO_TIMESTAMPNS) */
     rt_status st;
     /* loop state */
     int n_nodes;
     int32_t node_ids[MAXNODES];
     int64_t heartbeat_ns[MAXNODES];
-    int64_t nmt_grace_until;   /* after a reset's NMT start: a heartbeat sent before it may still say pre-op */
+    int64_t nmt_grace_until;   /* after a reset's NMT start: a heartbeat sent before it may still say pre-op,
+                                * and a drive coming back to operational may not have sent its TPDO yet */
+    int64_t disable_at;        /* closing after a fault the drives stop by themselves: disable from this cycle */
+    int64_t host_calls;        /* bumped by the host each step of the cell (rt_host_alive) */
+    int64_t host_seen_calls, host_seen_ns;
+    int64_t send_by;           /* the cycle's own frames are on the wire by then, or the cycle failed */
+    int64_t wall_offset_ns;    /* CLOCK_REALTIME − CLOCK_MONOTONIC, for the arrival stamps */
+    int busy_inject;           /* fault injection: the next sends find the transmit queue full */
     int32_t position[MAXJ];
     int32_t controlwords[MAXJ];
     double hist[FEEDBACK_DELAY + 1][MAXJ];
@@ -133,7 +164,7 @@ typedef struct {
     int64_t sent_outputs_ns;
     int bus_error;
     double max_step[MAXJ], max_step_change[MAXJ];
-    int64_t stall_ns;          /* fault injection: each cycle's first RPDO leaves this late */
+    int64_t stall_ns;          /* fault injection (__atomic): each cycle's frames leave this late */
     int64_t sync_sent_ns;      /* when this cycle's SYNC left */
     /* queues */
     struct frame rx[RING]; int64_t rx_ns[RING]; int rx_head, rx_len;
@@ -180,20 +211,51 @@ static int towards_enabled(int state, int last_cw) {
 
 /* ---- the wire ------------------------------------------------------------------------------------------ */
 
+static void nap_ns(int64_t ns) {
+    struct timespec ts = {.tv_sec = 0, .tv_nsec = ns};
+    nanosleep(&ts, NULL);
+}
+
+/* A transmit queue that is full for now (the socket's EAGAIN, the qdisc's ENOBUFS), not a bus that is gone. */
+static int queue_full(int e) { return e == EAGAIN || e == EWOULDBLOCK || e == ENOBUFS; }
+
+static ssize_t put(core *c, const struct frame *f) {
+    if (c->busy_inject) { /* fault injection: the transmit queue full (negative: for good) */
+        if (c->busy_inject > 0) c->busy_inject--;
+        errno = ENOBUFS;
+        return -1;
+    }
+    return send(c->fd, f, sizeof *f, MSG_DONTWAIT | MSG_NOSIGNAL);
+}
+
+/* One of the cycle's own frames. A full transmit queue is counted and tried again until the cycle's send_by;
+ * only a frame still refused then, or a real failure (bus-off, the interface down, the wire gone), is a bus
+ * fault. */
 static int send_frame(core *c, uint32_t id, int dlc, const uint8_t *data) {
     struct frame f;
     memset(&f, 0, sizeof f);
     f.id = id;
     f.dlc = (uint8_t)dlc;
     if (dlc) memcpy(f.data, data, (size_t)dlc);
-    ssize_t r = send(c->fd, &f, sizeof f, MSG_DONTWAIT | MSG_NOSIGNAL);
-    if (r != (ssize_t)sizeof f) {
+    for (;;) {
+        if (put(c, &f) == (ssize_t)sizeof f) {
+            c->st.bits += frame_bits(dlc);
+            return 1;
+        }
+        int e = errno;
+        if (queue_full(e)) {
+            c->st.tx_busy++;
+            if (mono_ns() < c->send_by) {
+                nap_ns(SEND_RETRY_NS);
+                continue;
+            }
+            if (!c->bus_error) c->bus_error = 4;
+        } else if (!c->bus_error) {
+            c->bus_error = 2;
+        }
         c->st.send_errors++;
-        if (!c->bus_error) c->bus_error = 2; /* send failed: bus-off or the wire gone */
         return 0;
     }
-    c->st.bits += frame_bits(dlc);
-    return 1;
 }
 
 static int node_index(core *c, int node) {
@@ -211,6 +273,7 @@ static int is_warning(core *c, int code, int reg) {
 
 static void latch(core *c, int kind, int64_t now, const char *fmt, ...);
 
+/* A frame that arrived at `now` (its arrival, where the descriptor stamps it). */
 static void on_frame(core *c, const struct frame *f, int64_t now) {
     c->st.bits += frame_bits(f->dlc);
     if (f->id & CAN_ERR_FLAG) {
@@ -268,27 +331,59 @@ static void on_frame(core *c, const struct frame *f, int64_t now) {
     pthread_cond_broadcast(&c->rx_cond);
 }
 
+/* One frame off the descriptor and when it arrived: the kernel's stamp where the descriptor gives one (on the
+ * thread, where frames wait up to a period for the next drain), else `now`. */
+static ssize_t take(core *c, struct frame *f, int64_t now, int64_t *at) {
+    *at = now;
+    if (!c->stamped || !c->thread_on) return recv(c->fd, f, sizeof *f, MSG_DONTWAIT);
+    char control[64];
+    struct iovec iov = {.iov_base = f, .iov_len = sizeof *f};
+    struct msghdr m = {.msg_iov = &iov, .msg_iovlen = 1, .msg_control = control, .msg_controllen = sizeof control};
+    ssize_t r = recvmsg(c->fd, &m, MSG_DONTWAIT);
+    if (r <= 0) return r;
+    for (struct cmsghdr *h = CMSG_FIRSTHDR(&m); h; h = CMSG_NXTHDR(&m, h))
+        if (h->cmsg_level == SOL_SOCKET && h->cmsg_type == SO_TIMESTAMPNS) {
+            struct timespec ts;
+            memcpy(&ts, CMSG_DATA(h), sizeof ts);
+            int64_t t = (int64_t)ts.tv_sec * 1000000000LL + ts.tv_nsec - c->wall_offset_ns;
+            if (t < now) *at = t;
+        }
+    return r;
+}
+
 static void drain(core *c, int64_t now) {
     struct frame f;
+    int64_t at;
     if (c->closed) return;
+    if (c->stamped) {
+        struct timespec w;
+        clock_gettime(CLOCK_REALTIME, &w);
+        c->wall_offset_ns = (int64_t)w.tv_sec * 1000000000LL + w.tv_nsec - mono_ns();
+    }
     for (int i = 0; i < MAX_FRAMES_PER_POLL; i++) {
-        ssize_t r = recv(c->fd, &f, sizeof f, MSG_DONTWAIT);
+        ssize_t r = take(c, &f, now, &at);
         if (r < 0) {
             if (errno != EAGAIN && errno != EWOULDBLOCK && errno != EINTR && c->seeded && !c->bus_error)
                 c->bus_error = 3; /* receive failed: the interface down or the wire gone */
             return;
         }
         if (r == 0) return;
-        if (r >= 8) on_frame(c, &f, now);
+        if (r == FRAME_SIZE) on_frame(c, &f, at);
     }
 }
 
+/* The frames Python queued (SDO, NMT), after the cycle's own and at most PASS_PER_CYCLE of them: a full
+ * transmit queue keeps the rest for the next cycle, and only a real failure is a bus fault. */
 static void flush_tx(core *c) {
-    while (c->tx_len) {
+    for (int k = 0; c->tx_len && k < PASS_PER_CYCLE; k++) {
         struct frame *f = &c->tx[c->tx_head];
-        if (send(c->fd, f, sizeof *f, MSG_DONTWAIT | MSG_NOSIGNAL) != (ssize_t)sizeof *f) {
-            c->st.send_errors++;
-            if (errno != EAGAIN && errno != EWOULDBLOCK && !c->bus_error) c->bus_error = 2;
+        if (put(c, f) != (ssize_t)sizeof *f) {
+            if (queue_full(errno)) {
+                c->st.tx_busy++;
+            } else {
+                c->st.send_errors++;
+                if (!c->bus_error) c->bus_error = 2;
+            }
             return; /* kept for the next cycle */
         }
         c->st.bits += frame_bits(f->dlc);
@@ -308,21 +403,36 @@ static void velocity(core *c, double *q, double *v) {
     }
 }
 
-static void begin_ramp(core *c, int after) {
-    int n = c->cfg.n;
-    double q[MAXJ], v[MAXJ], t_stop = 0.0, period = c->cfg.period_ns * 1e-9;
+/* Periods a stop at the joints' acceleration limits takes from the last setpoints' speed (and where from). */
+static int stop_periods(core *c, double *q, double *v) {
+    double t_stop = 0.0, period = c->cfg.period_ns * 1e-9;
+    if (c->hist_len < 1) return 0;
     velocity(c, q, v);
-    for (int j = 0; j < n; j++) {
+    for (int j = 0; j < c->cfg.n; j++) {
         double t = fabs(v[j]) / c->cfg.acceleration[j];
         if (t > t_stop) t_stop = t;
-        c->ramp_q[j] = q[j];
-        c->ramp_v0[j] = v[j];
     }
-    c->ramp_n = (int)ceil(t_stop / period - 1e-9);
+    return (int)ceil(t_stop / period - 1e-9);
+}
+
+static void begin_ramp(core *c, int after) {
+    double q[MAXJ], v[MAXJ];
+    c->ramp_n = stop_periods(c, q, v);
+    memcpy(c->ramp_q, q, sizeof(double) * c->cfg.n);
+    memcpy(c->ramp_v0, v, sizeof(double) * c->cfg.n);
     c->ramp_k = 0;
     c->after_ramp = after;
     c->moving_buf = -1;
     c->st.mode = M_STOPPING;
+}
+
+/* The drives stop themselves: Quick Stop to every drive, on their own ramp (0x6085, our acceleration). A
+ * disable (asked now or later) waits until that ramp has had its time and the drives' reports have caught up. */
+static void drives_stop(core *c) {
+    double q[MAXJ], v[MAXJ];
+    c->st.mode = M_FAULTED;
+    c->moving_buf = -1;
+    c->disable_at = c->st.cycle + stop_periods(c, q, v) + FEEDBACK_DELAY + 1;
 }
 
 static void ramp_next(core *c, double *q) {
@@ -336,10 +446,14 @@ static void ramp_next(core *c, double *q) {
     memcpy(q, c->ramp_q, sizeof(double) * n);
 }
 
+/* The first cause latches, the valves go safe and the arm stops: our ramp, or the drives' own quick stop where
+ * we cannot play one. A disable asked for (closing) is carried out whatever latches: the ramp still ends
+ * disabled, a drives' stop goes on to disable them, a disable under way goes on. */
 static void latch(core *c, int kind, int64_t now, const char *fmt, ...) {
+    int m = c->st.mode;
     if (c->st.fault_kind != F_NONE) {
         c->st.also |= 1 << kind;
-        if (DRIVE_STOP(kind) && c->st.mode == M_STOPPING) c->st.mode = M_FAULTED;
+        if (DRIVE_STOP(kind) && m == M_STOPPING) drives_stop(c);
         return;
     }
     va_list ap;
@@ -351,11 +465,12 @@ static void latch(core *c, int kind, int64_t now, const char *fmt, ...) {
     c->st.fault_cycle = c->st.cycle;
     c->st.fault_time_ns = now;
     c->requested_outputs &= ~c->cfg.safe_clear;
-    int m = c->st.mode;
-    if (m == M_STOPPING && !DRIVE_STOP(kind)) {
-        c->after_ramp = M_FAULTED;
+    if (m == M_DISABLING || (m == M_DISABLED && c->st.closing)) {
+        /* letting go already: the disable goes on */
+    } else if (m == M_STOPPING && !DRIVE_STOP(kind)) {
+        if (c->after_ramp != M_DISABLING) c->after_ramp = M_FAULTED;
     } else if (DRIVE_STOP(kind) || (m != M_HOLDING && m != M_MOVING) || c->hist_len < 2) {
-        c->st.mode = M_FAULTED;
+        drives_stop(c);
     } else {
         begin_ramp(c, M_FAULTED);
     }
@@ -366,6 +481,8 @@ static void check(core *c, int64_t now, const int *states, const double *q_actua
     if (c->bus_error)
         latch(c, F_BUS_OFF, now, c->bus_error == 1   ? "bus-off (error frame)"
                                  : c->bus_error == 2 ? "send failed (bus-off?)"
+                                 : c->bus_error == 4 ? "setpoints not sent within the deadline: the transmit "
+                                                       "queue stayed full (txqueuelen of the interface?)"
                                                      : "receive failed (the interface down?)");
     int64_t window_start = c->st.cycle - s->missed_window;
     while (c->miss_len && c->misses[c->miss_head] <= window_start) {
@@ -385,11 +502,12 @@ static void check(core *c, int64_t now, const int *states, const double *q_actua
             else latch(c, F_HEARTBEAT, now, "node %d: NMT %d", c->node_ids[i], ns);
         }
     }
+    int grace = now <= c->nmt_grace_until; /* after a reset: a drive back to operational may not have sent yet */
     for (int j = 0; j < s->n; j++)
-        if (c->st.feedback_age[j] > s->feedback_timeout)
+        if (c->st.feedback_age[j] > s->feedback_timeout && !grace)
             latch(c, F_FEEDBACK_LOST, now, "joint %d (node %d): no position for %d cycles", j + 1, s->nodes[j],
                   c->st.feedback_age[j]);
-    if (s->io_node && c->st.inputs_age > s->feedback_timeout)
+    if (s->io_node && c->st.inputs_age > s->feedback_timeout && !grace)
         latch(c, F_FEEDBACK_LOST, now, "I/O node %d: no inputs for %d cycles", s->io_node, c->st.inputs_age);
     if (s->io_node && s->io_estop_bit >= 0 && c->st.inputs_age <= s->feedback_timeout &&
         !((c->st.inputs >> s->io_estop_bit) & 1))
@@ -413,6 +531,15 @@ static void check(core *c, int64_t now, const int *states, const double *q_actua
                     break;
                 }
             }
+        }
+    }
+    if (s->host_timeout_ns > 0 && !c->st.closing) {
+        if (c->host_calls != c->host_seen_calls) {
+            c->host_seen_calls = c->host_calls;
+            c->host_seen_ns = now;
+        } else if (c->host_calls > 0 && now - c->host_seen_ns > s->host_timeout_ns) {
+            latch(c, F_HOST_TIMEOUT, now, "host: the cell has not called in for %.0f ms (control.host_timeout %.0f ms)",
+                  (now - c->host_seen_ns) / 1e6, s->host_timeout_ns / 1e6);
         }
     }
     if (c->st.mode == M_ENABLING && now > c->enable_deadline) {
@@ -502,10 +629,15 @@ static void setpoints(core *c, int64_t now, const int *states, const double *q_a
         }
         return;
     }
+    if (c->st.mode == M_FAULTED && c->st.closing && c->st.cycle >= c->disable_at) c->st.mode = M_DISABLING;
     if (c->st.mode == M_DISABLING) {
+        /* Disabled: every drive reports, and none is energised (Operation Enabled, Quick Stop Active, Fault
+         * Reaction Active). One that does not report cannot confirm: the disable goes on being sent (a bus back
+         * from bus-off delivers it), and the host's close says which did not confirm. */
         int done = 1;
         for (int j = 0; j < n; j++)
-            done &= states[j] != ST_OPERATION_ENABLED || c->st.feedback_age[j] > c->cfg.feedback_timeout;
+            done &= c->st.feedback_age[j] <= c->cfg.feedback_timeout && states[j] != ST_OPERATION_ENABLED &&
+                    states[j] != ST_QUICK_STOP_ACTIVE && states[j] != ST_FAULT_REACTION;
         if (done) c->st.mode = M_DISABLED;
     }
     if (c->st.mode == M_DISABLED || c->st.mode == M_DISABLING) {
@@ -550,8 +682,9 @@ static void run_cycle(core *c, int64_t now) {
     int n = s->n, states[MAXJ], cws[MAXJ];
     double q_actual[MAXJ], q[MAXJ];
     c->st.cycle++;
-    for (int j = 0; j < n; j++) c->st.feedback_age[j]++;
-    c->st.inputs_age++;
+    for (int j = 0; j < n; j++)
+        if (c->st.feedback_age[j] < AGE_MAX) c->st.feedback_age[j]++;
+    if (c->st.inputs_age < AGE_MAX) c->st.inputs_age++;
     drain(c, now);
     for (int j = 0; j < n; j++) {
         q_actual[j] = (c->position[j] - s->offset_counts[j]) / s->counts_per_rad[j];
@@ -559,6 +692,13 @@ static void run_cycle(core *c, int64_t now) {
     }
     check(c, now, states, q_actual);
     setpoints(c, now, states, q_actual, cws, q);
+    if (s->send_sync) {
+        send_frame(c, 0x080, 0, NULL);
+        c->sync_sent_ns = mono_ns();
+        c->st.syncs++;
+    } else {
+        c->st.bits += frame_bits(0);
+    }
     for (int j = 0; j < n; j++) {
         uint8_t d[6];
         double target = states[j] == ST_OPERATION_ENABLED ? q[j] : q_actual[j];
@@ -566,13 +706,6 @@ static void run_cycle(core *c, int64_t now) {
         d[1] = cws[j] >> 8 & 0xFF;
         put_le32(d + 2, to_counts(c, j, target));
         send_frame(c, 0x200 + (uint32_t)s->nodes[j], 6, d);
-    }
-    if (s->send_sync) {
-        send_frame(c, 0x080, 0, NULL);
-        c->sync_sent_ns = mono_ns();
-        c->st.syncs++;
-    } else {
-        c->st.bits += frame_bits(0);
     }
     if (c->st.cycle % s->heartbeat_every == 0) {
         uint8_t hb = 5;
@@ -625,6 +758,7 @@ static void record(core *c, int64_t due, int64_t begin, int64_t end, int64_t ski
 }
 
 static void tick(core *c, int64_t due, int64_t begin, int64_t skipped) {
+    c->send_by = begin + c->cfg.deadline_ns;
     take_pending(c);
     run_cycle(c, begin);
     record(c, due, begin, mono_ns(), skipped);
@@ -632,16 +766,26 @@ static void tick(core *c, int64_t due, int64_t begin, int64_t skipped) {
 
 /* ---- the thread ---------------------------------------------------------------------------------------- */
 
+#define STACK_PREFAULT (64 * 1024)
+
+/* The stack the cycle will use, touched once before the first cycle: no page fault in the loop. */
+static void __attribute__((noinline)) prefault_stack(void) {
+    volatile char stack[STACK_PREFAULT];
+    for (size_t i = 0; i < sizeof stack; i += 4096) stack[i] = 0;
+}
+
 static void *thread_main(void *arg) {
     core *c = arg;
     int64_t period = c->cfg.period_ns;
+    prefault_stack();
     int64_t next = mono_ns() + period;
-    while (!c->stop) {
+    while (!__atomic_load_n(&c->stop, __ATOMIC_ACQUIRE)) {
         sleep_until(next);
         int64_t now = mono_ns(), skipped = 0;
         if (now >= next + period) skipped = (now - next) / period;
         int64_t due = next + skipped * period;
-        if (c->stall_ns) sleep_until(mono_ns() + c->stall_ns); /* fault injection, outside the lock */
+        int64_t stall = __atomic_load_n(&c->stall_ns, __ATOMIC_RELAXED);
+        if (stall) sleep_until(mono_ns() + stall); /* fault injection, outside the lock */
         pthread_mutex_lock(&c->mu);
         c->sync_sent_ns = now;
         tick(c, due, now, skipped);
@@ -661,16 +805,72 @@ const char *rt_source_sha256(void) { return RTCORE_SOURCE_SHA256; }
 int rt_sizeof_config(void) { return (int)sizeof(rt_config); }
 int rt_sizeof_status(void) { return (int)sizeof(rt_status); }
 
+/* 0 if the core can run on cfg, else 1 and why (a zero period or timeout, a bit outside the I/O byte, ...). */
+int rt_check_config(const rt_config *cfg, char *why, int size) {
+#define BAD(...) do { snprintf(why, (size_t)size, __VA_ARGS__); return 1; } while (0)
+    if (cfg->n < 1 || cfg->n > MAXJ) BAD("%d joints (1..%d)", cfg->n, MAXJ);
+    if (cfg->period_ns <= 0) BAD("period %lld ns: must be positive", (long long)cfg->period_ns);
+    if (cfg->deadline_ns <= 0 || cfg->deadline_ns > cfg->period_ns)
+        BAD("deadline %lld ns: must be positive and at most the period", (long long)cfg->deadline_ns);
+    if (cfg->heartbeat_timeout_ns <= 0) BAD("heartbeat timeout %lld ns: must be positive",
+                                            (long long)cfg->heartbeat_timeout_ns);
+    if (cfg->enable_timeout_ns <= 0) BAD("enable timeout %lld ns: must be positive", (long long)cfg->enable_timeout_ns);
+    if (cfg->refresh_ns <= 0) BAD("output refresh %lld ns: must be positive", (long long)cfg->refresh_ns);
+    if (cfg->nmt_grace_ns < 0) BAD("NMT grace %lld ns: must not be negative", (long long)cfg->nmt_grace_ns);
+    if (cfg->host_timeout_ns < 0) BAD("host timeout %lld ns: must not be negative", (long long)cfg->host_timeout_ns);
+    if (cfg->heartbeat_every < 1) BAD("heartbeat every %d cycles: at least 1", cfg->heartbeat_every);
+    if (cfg->feedback_timeout < 1) BAD("feedback timeout %d cycles: at least 1", cfg->feedback_timeout);
+    if (cfg->max_missed < 1 || cfg->missed_window < 1) BAD("missed deadlines %d in %d cycles: both at least 1",
+                                                           cfg->max_missed, cfg->missed_window);
+    if (cfg->capacity < 2) BAD("a trajectory of %d samples: at least 2", cfg->capacity);
+    if (cfg->n_warnings < 0 || cfg->n_warnings > MAXWARN) BAD("%d EMCY warnings (0..%d)", cfg->n_warnings, MAXWARN);
+    if (cfg->io_estop_bit < -1 || cfg->io_estop_bit > 7) BAD("e-stop input bit %d (0..7, -1 not fitted)",
+                                                            cfg->io_estop_bit);
+    if (cfg->safe_clear & ~0xFF) BAD("safe outputs 0x%X beyond the 8-bit I/O byte", (unsigned)cfg->safe_clear);
+    if (cfg->priority < 0 || cfg->priority > 99) BAD("SCHED_FIFO priority %d (0..99)", cfg->priority);
+    if (cfg->master_node < 1 || cfg->master_node > 127) BAD("master node %d (1..127)", cfg->master_node);
+    if (cfg->io_node < 0 || cfg->io_node > 127) BAD("I/O node %d (1..127, 0 none)", cfg->io_node);
+    if (!(cfg->following_error > 0 && isfinite(cfg->following_error)))
+        BAD("following error %g rad: must be positive", cfg->following_error);
+    for (int j = 0; j < cfg->n; j++) {
+        if (cfg->nodes[j] < 1 || cfg->nodes[j] > 127) BAD("joint %d: node %d (1..127)", j + 1, cfg->nodes[j]);
+        if (!(isfinite(cfg->counts_per_rad[j]) && cfg->counts_per_rad[j] != 0) || !isfinite(cfg->offset_counts[j]))
+            BAD("joint %d: %g counts per rad, offset %g", j + 1, cfg->counts_per_rad[j], cfg->offset_counts[j]);
+        if (!(cfg->velocity[j] > 0 && isfinite(cfg->velocity[j])) ||
+            !(cfg->acceleration[j] > 0 && isfinite(cfg->acceleration[j])))
+            BAD("joint %d: velocity %g, acceleration %g: both must be positive", j + 1, cfg->velocity[j],
+                cfg->acceleration[j]);
+        if (!(cfg->lower[j] < cfg->upper[j]) || !isfinite(cfg->lower[j]) || !isfinite(cfg->upper[j]))
+            BAD("joint %d: range [%g, %g]", j + 1, cfg->lower[j], cfg->upper[j]);
+    }
+#undef BAD
+    return 0;
+}
+
+/* A core on its own duplicate of fd (the caller's may close whenever it likes); NULL for a configuration that
+ * rt_check_config refuses, a descriptor that cannot be duplicated, or no memory. */
 void *rt_create(const rt_config *cfg, int fd) {
-    if (cfg->n < 1 || cfg->n > MAXJ || cfg->n_warnings > MAXWARN || cfg->capacity < 1) return NULL;
+    char why[200];
+    if (rt_check_config(cfg, why, sizeof why)) return NULL;
     core *c = calloc(1, sizeof(core));
     if (!c) return NULL;
     c->cfg = *cfg;
-    c->fd = fd;
+    c->fd = fcntl(fd, F_DUPFD_CLOEXEC, 0);
+    if (c->fd < 0) {
+        free(c);
+        return NULL;
+    }
+    int domain = 0;
+    socklen_t len = sizeof domain;
+    /* On a CAN_RAW socket (the line) the twin's fault injection never runs. */
+    c->injectable = getsockopt(c->fd, SOL_SOCKET, SO_DOMAIN, &domain, &len) == 0 && domain != AF_CAN;
+    int on = 1;
+    c->stamped = setsockopt(c->fd, SOL_SOCKET, SO_TIMESTAMPNS, &on, sizeof on) == 0;
     for (int k = 0; k < 2; k++) {
         c->buf[k] = calloc((size_t)cfg->capacity * cfg->n, sizeof(double));
         if (!c->buf[k]) {
             free(c->buf[0]);
+            close(c->fd);
             free(c);
             return NULL;
         }
@@ -725,6 +925,14 @@ void rt_seed(void *h, const int32_t *statusword, const int32_t *position, int32_
 int rt_start(void *h) {
     core *c = h;
     if (c->thread_on || c->closed) return -1;
+    /* Every page the process has and will have stays in memory once touched (ONFAULT: nothing populated up
+     * front, which would pin every mapping torch reserves): no major fault on the cycle's path. */
+#ifdef MCL_ONFAULT
+    int locked = mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT);
+#else
+    int locked = mlockall(MCL_CURRENT | MCL_FUTURE);
+#endif
+    int lock_errno = locked == 0 ? 0 : errno;
     mlock(c, sizeof *c);
     for (int k = 0; k < 2; k++) mlock(c->buf[k], (size_t)c->cfg.capacity * c->cfg.n * sizeof(double));
     pthread_attr_t a;
@@ -737,12 +945,15 @@ int rt_start(void *h) {
         pthread_attr_setschedparam(&a, &sp);
         granted = 1;
     }
-    c->stop = 0;
+    __atomic_store_n(&c->stop, 0, __ATOMIC_RELEASE);
+    /* thread_on before the thread exists: from here on the caller's thread never steps or reads the descriptor;
+     * the lock held until it is set, so the thread's first cycle sees a consistent core. */
     pthread_mutex_lock(&c->mu);
+    c->st.mem_locked = lock_errno ? -lock_errno : 1;
     int64_t now = mono_ns();
     for (int i = 0; i < c->n_nodes; i++)
         if (c->heartbeat_ns[i] < now) c->heartbeat_ns[i] = now;
-    pthread_mutex_unlock(&c->mu);
+    c->thread_on = 1;
     int r = pthread_create(&c->thread, &a, thread_main, c);
     if (r != 0 && granted) { /* SCHED_FIFO refused: the same thread at normal priority */
         pthread_attr_destroy(&a);
@@ -751,11 +962,15 @@ int rt_start(void *h) {
         r = pthread_create(&c->thread, &a, thread_main, c);
     }
     pthread_attr_destroy(&a);
-    if (r != 0) return -1;
+    if (r != 0) {
+        c->thread_on = 0;
+        pthread_mutex_unlock(&c->mu);
+        return -1;
+    }
     pthread_setname_np(c->thread, "rt-core");
-    c->thread_on = 1;
     c->st.running = 1;
     c->st.rt_granted = granted;
+    pthread_mutex_unlock(&c->mu);
     return granted;
 }
 
@@ -765,7 +980,7 @@ void rt_close(void *h) {
     pthread_mutex_lock(&c->mu);
     int was_on = c->thread_on, was_closed = c->closed;
     c->closed = 1;
-    c->stop = 1;
+    __atomic_store_n(&c->stop, 1, __ATOMIC_RELEASE);
     pthread_cond_broadcast(&c->rx_cond);
     pthread_mutex_unlock(&c->mu);
     if (was_closed) return;
@@ -773,6 +988,7 @@ void rt_close(void *h) {
     pthread_mutex_lock(&c->mu);
     c->thread_on = 0;
     c->st.running = 0;
+    close(c->fd);
     pthread_mutex_unlock(&c->mu);
 }
 
@@ -793,6 +1009,7 @@ int rt_step(void *h, int64_t now_ns) {
     core *c = h;
     if (c->thread_on || c->closed) return -1;
     pthread_mutex_lock(&c->mu);
+    c->send_by = mono_ns() + c->cfg.deadline_ns;
     take_pending(c);
     run_cycle(c, now_ns);
     record(c, now_ns, now_ns, now_ns + c->stall_ns, 0); /* a stall injected is simulated time, not slept */
@@ -812,6 +1029,7 @@ void rt_enable(void *h, int64_t now_ns) {
     core *c = h;
     pthread_mutex_lock(&c->mu);
     if (c->st.mode == M_DISABLED && c->st.fault_kind == F_NONE) { /* a latched fault wants reset() */
+        c->st.closing = 0;
         c->st.mode = M_ENABLING;
         c->enabled_for = 0;
         c->enable_deadline = now_ns + c->cfg.enable_timeout_ns;
@@ -881,18 +1099,32 @@ int rt_reset(void *h, int64_t now_ns) {
         for (int j = 0; j < c->cfg.n; j++) c->st.feedback_age[j] = 0;
         c->st.inputs_age = 0;
         c->nmt_grace_until = now_ns + c->cfg.nmt_grace_ns;
+        c->host_seen_ns = now_ns;
+        c->st.closing = 0;
     }
     pthread_mutex_unlock(&c->mu);
     return was;
 }
 
+/* Bring the arm to rest and disable every drive; carried out whatever latches meanwhile (the host, which asks
+ * this as it closes, is no longer watched). */
 void rt_disable(void *h) {
     core *c = h;
     pthread_mutex_lock(&c->mu);
+    c->st.closing = 1;
     int m = c->st.mode;
     if (m == M_HOLDING || m == M_MOVING) begin_ramp(c, M_DISABLING);
-    else if (m != M_STOPPING) c->st.mode = M_DISABLING;
-    else c->after_ramp = M_DISABLING;
+    else if (m == M_STOPPING) c->after_ramp = M_DISABLING;
+    else if (m == M_ENABLING || m == M_DISABLED) c->st.mode = M_DISABLING;
+    /* M_FAULTED: on to disabling once any stop the drives make themselves has had its time (setpoints()) */
+    pthread_mutex_unlock(&c->mu);
+}
+
+/* The host's call each step of the cell: its silence past host_timeout, once it has called, is a fault. */
+void rt_host_alive(void *h) {
+    core *c = h;
+    pthread_mutex_lock(&c->mu);
+    c->host_calls++;
     pthread_mutex_unlock(&c->mu);
 }
 
@@ -904,16 +1136,28 @@ void rt_heartbeats_from(void *h, int64_t now_ns) {
     pthread_mutex_unlock(&c->mu);
 }
 
-void rt_inject_stall(void *h, int64_t ns) {
+/* Fault injection for the twin (refused on a CAN_RAW socket, the line): every cycle's frames leave ns late. */
+int rt_inject_stall(void *h, int64_t ns) {
     core *c = h;
+    if (!c->injectable) return -1;
+    __atomic_store_n(&c->stall_ns, ns, __ATOMIC_RELAXED);
+    return 0;
+}
+
+/* Fault injection for the twin: the next n sends find the transmit queue full (n < 0: every one). */
+int rt_inject_busy(void *h, int n) {
+    core *c = h;
+    if (!c->injectable) return -1;
     pthread_mutex_lock(&c->mu);
-    c->stall_ns = ns;
+    c->busy_inject = n;
     pthread_mutex_unlock(&c->mu);
+    return 0;
 }
 
 /* ---- pass-through: non-cyclic frames (SDO, NMT) for python-can, one owner of the descriptor ------------- */
 
-/* Queue a frame to send; without the thread it leaves at once. 0 sent or queued, -1 queue full or refused. */
+/* Queue a frame to send: it leaves after a cycle's own frames, PASS_PER_CYCLE a cycle. Before rt_seed (the boot,
+ * no cycle yet) it leaves at once. 0 sent or queued, -1 queue full or refused. */
 int rt_send(void *h, uint32_t id, int dlc, const uint8_t *data) {
     core *c = h;
     struct frame f;
@@ -925,7 +1169,7 @@ int rt_send(void *h, uint32_t id, int dlc, const uint8_t *data) {
     pthread_mutex_lock(&c->mu);
     if (c->closed) {
         r = -1;
-    } else if (!c->thread_on) {
+    } else if (!c->thread_on && !c->seeded) {
         if (send(c->fd, &f, sizeof f, MSG_DONTWAIT | MSG_NOSIGNAL) != (ssize_t)sizeof f) r = -1;
         else c->st.bits += frame_bits(f.dlc);
     } else if (c->tx_len < RING) {

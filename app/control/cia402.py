@@ -50,6 +50,10 @@ class State(enum.Enum):
     FAULT = "fault"
 
 
+# The drive function on (torque on the motor): what a disable must end.
+ENERGISED = frozenset({State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE, State.FAULT_REACTION})
+
+
 # (mask, value, state), CiA 402 table of statusword bits 0-3, 5, 6.
 _DECODE = (
     (0x4F, 0x00, State.NOT_READY),

@@ -75,3 +75,10 @@ class Ticker:
         due = self.next_ns
         self.next_ns += self.period_ns
         return due, skipped
+
+    def started(self, at_ns: int) -> None:
+        """The cycle just run sent its SYNC at at_ns. Never early: a cycle woken late (beyond a twentieth of the
+        period, the timer's own jitter) moves the schedule, so the next comes a whole period after it rather than
+        a short interval later, as the real-time core does."""
+        if self.next_ns < at_ns + self.period_ns - self.period_ns // 20:
+            self.next_ns = at_ns + self.period_ns

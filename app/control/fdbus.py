@@ -4,6 +4,7 @@ answer the cell from their own process (this machine's kernel may have no vcan).
 
 from __future__ import annotations
 
+import errno
 import select
 import socket
 import struct
@@ -55,7 +56,7 @@ class FdBus(can.BusABC):
             self.sock.send(pack(msg))
         except BlockingIOError:
             if not select.select([], [self.sock], [], timeout or 0.0)[1]:
-                raise can.CanOperationError("send buffer full") from None
+                raise can.CanOperationError("send buffer full", errno.EAGAIN) from None
             self.sock.send(pack(msg))
         except OSError as e:
             raise can.CanOperationError(f"the wire is gone: {e}") from None
@@ -71,20 +72,22 @@ class FdBus(can.BusABC):
         return data, time.time()
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        try:
-            data, stamp = self._read()
-        except BlockingIOError:
-            if timeout == 0.0 or not select.select([self.sock], [], [], timeout)[0]:
-                return None, False
+        while True:
             try:
                 data, stamp = self._read()
             except BlockingIOError:
+                if timeout == 0.0 or not select.select([self.sock], [], [], timeout)[0]:
+                    return None, False
+                try:
+                    data, stamp = self._read()
+                except BlockingIOError:
+                    return None, False
+            except OSError:
                 return None, False
-        except OSError:
-            return None, False
-        if not data:  # the other end closed
-            return None, False
-        return unpack(data, stamp), False
+            if not data:  # the other end closed
+                return None, False
+            if len(data) == CAN_FRAME.size:  # anything else is no classic CAN frame: nothing of it is read
+                return unpack(data, stamp), False
 
     def shutdown(self) -> None:
         super().shutdown()

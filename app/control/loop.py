@@ -1,9 +1,10 @@
 """The control thread: one cycle per SYNC period, the only writer to the bus once the drives are booted.
 
 Each cycle: take the frames that came in, check every fault source, compute and validate the setpoints
-(hold, trajectory, stop ramp), send them with the controlwords, SYNC (where the loop is the SYNC source),
-our heartbeat and the valve outputs. Other threads talk to it through a command queue and read the
-latest Status; nothing else is shared.
+(hold, trajectory, stop ramp), send SYNC (where the loop is the SYNC source), then the setpoints with the
+controlwords, our heartbeat and the valve outputs. SYNC goes first, as on the real-time core: the setpoints
+sent inside the synchronous window after SYNC k are what the drives latch at SYNC k+1. Other threads talk
+to it through a command queue and read the latest Status; nothing else is shared.
 
 A fault latches with its first cause, puts the valves in their safe state and stops the arm: our stop
 ramp, then Quick Stop Active (the drives hold), or, where we cannot play a ramp in time, the drives' own
@@ -38,9 +39,12 @@ from app.planning.trajectory import JointTrajectory
 
 log = logging.getLogger(__name__)
 
-# The position a drive reports answers the setpoint sent this many cycles before: one cycle to be latched
-# at SYNC, one to move before the next SYNC samples it.
-FEEDBACK_DELAY = 2
+# The position a drive reports answers the setpoint sent this many cycles before. With SYNC sent first, as
+# this loop and the real-time core do: a cycle until the next SYNC latches it, one to move before the SYNC
+# after samples it, and that report is read the cycle after. With SYNC from the kernel's broadcast manager
+# (periodic) the setpoints go half-way between two SYNCs and are latched at the next: one cycle less.
+FEEDBACK_DELAY = 3
+PERIODIC_FEEDBACK_DELAY = 2
 
 
 class Mode(enum.Enum):
@@ -58,6 +62,16 @@ FOLLOWING = (Mode.HOLDING, Mode.MOVING, Mode.STOPPING)  # modes in which every d
 
 class ControlError(RuntimeError):
     """A request the loop cannot take in its present mode (e.g. a motion while faulted)."""
+
+
+def report_disable(unconfirmed: tuple[int, ...], status: Status) -> None:
+    """The close's last word: every drive disabled, or which did not confirm it (either stream)."""
+    if not unconfirmed:
+        log.info("control: closed, every drive disabled%s", f" (after {status.fault})" if status.fault else "")
+        return
+    states = ", ".join(f"joint {j}: {status.drives[j - 1].value}" for j in unconfirmed)
+    log.error("control: closed, but drive(s) of joint(s) %s did not confirm that they are disabled (%s); they "
+              "stop on their own watch of our heartbeat", ", ".join(map(str, unconfirmed)), states)
 
 
 @dataclass(frozen=True)
@@ -157,13 +171,19 @@ class ControlLoop:
         self.periodic_sync = settings.bus.sync_source == "periodic" or (
             settings.bus.sync_source == "auto" and type(master.bus).__name__ == "SocketcanBus")
         self.heartbeat_every = max(1, int(settings.bus.master_heartbeat / settings.period + 1e-9))
+        self.feedback_delay = PERIODIC_FEEDBACK_DELAY if self.periodic_sync else FEEDBACK_DELAY
+        self.host_calls = 0  # bumped by the cell (host_alive), read by the loop's host watchdog
+        self._host_seen = (0, 0)  # (calls, when) as the loop last saw them
+        self._closing = False  # a disable was asked: it is carried out whatever latches meanwhile
+        self._disable_at = 0  # cycle from which the drives' own stop has had its time
+        self._sync_ns = 0
         # Loop-thread state.
         n = len(settings.bus.nodes)
         self.mode = Mode.DISABLED
         self.fault: Fault | None = None
         self._also: set[FaultKind] = set()
         self.cycle = 0
-        self._history: deque[np.ndarray] = deque(maxlen=FEEDBACK_DELAY + 1)
+        self._history: deque[np.ndarray] = deque(maxlen=self.feedback_delay + 1)
         self._controlwords = [cia402.CW_DISABLE_VOLTAGE] * n
         self._trajectory: JointTrajectory | None = None
         self._sample = 0  # of the trajectory being played
@@ -212,6 +232,10 @@ class ControlLoop:
         """A controlled stop and a latched fault with `reason` as its cause."""
         self._commands.put(("stop", reason))
 
+    def host_alive(self) -> None:
+        """The cell calls in, once a step: the loop's host watchdog (control.host_timeout) counts from here."""
+        self.host_calls += 1
+
     def reset(self) -> None:
         """Start every node again (NMT), clear a latched fault and re-enable; a cause still present latches
         again at once."""
@@ -237,18 +261,38 @@ class ControlLoop:
         """Poll the status until predicate holds; raises TimeoutError with the last status."""
         return wait_for(lambda: self.status, predicate, timeout, lambda: self.died)
 
-    def close(self, timeout: float = 3.0) -> None:
-        """Bring the arm to rest, disable the drives and end the thread."""
-        if self._thread is None:
-            return
+    def disable(self) -> None:
+        """Bring the arm to rest and disable every drive, carried out whatever latches meanwhile (the host
+        watchdog no longer watches: the host asks this as it closes)."""
         self._commands.put(("disable",))
+
+    def _undisabled(self, states: list[State] | tuple[State, ...]) -> tuple[int, ...]:
+        timeout = self.settings.feedback_timeout
+        return tuple(j + 1 for j, (st, age) in enumerate(zip(states, self.master.feedback_age, strict=True))
+                     if age > timeout or st in cia402.ENERGISED)
+
+    def undisabled(self) -> tuple[int, ...]:
+        """The joints (1-based) whose drives have not confirmed that they are disabled: not reporting, or
+        energised (none once the loop is disabled)."""
+        st = self.status
+        return () if st.mode is Mode.DISABLED else self._undisabled(st.drives)
+
+    def close(self, timeout: float = 3.0) -> tuple[int, ...]:
+        """Bring the arm to rest, disable the drives (whatever latches meanwhile) and end the thread: the joints
+        (1-based) whose drives did not confirm within `timeout` s that they are disabled."""
+        if self._thread is None:
+            return ()
+        self.disable()
         try:
             self.wait_for(lambda s: s.mode is Mode.DISABLED, timeout)
-        except (TimeoutError, ControlError) as e:
-            log.warning("control: closing without an orderly disable: %s", e)
+        except (TimeoutError, ControlError):
+            pass
+        unconfirmed = self.undisabled()
         self._stop_thread.set()
         self._thread.join(timeout)
         self._thread = None
+        report_disable(unconfirmed, self.status)
+        return unconfirmed
 
     # ---- the control thread -----------------------------------------------------------------------
 
@@ -263,7 +307,9 @@ class ControlLoop:
             ticker = Ticker(self.clock, self.period_ns, start + self.period_ns)
             while not self._stop_thread.is_set():
                 due, skipped = ticker.wait()
-                self._tick(due, self.clock.now_ns(), skipped)
+                begin = self.clock.now_ns()
+                self._tick(due, begin, skipped)
+                ticker.started(begin if self.periodic_sync else self._sync_ns)
         except BaseException as e:
             self.died = e
             log.exception("control: the loop died; the drives stop on our missing heartbeat")
@@ -298,11 +344,13 @@ class ControlLoop:
         controlwords, q = self._setpoints(now, states, q_actual)
         # A drive that is not enabled ignores its target; send where it is, so it cannot jump when re-enabled.
         enabled = [st is State.OPERATION_ENABLED for st in states]
-        m.send_setpoints(controlwords, self.scale.to_counts(np.where(enabled, q, q_actual)))
+        m.send_by = time.monotonic_ns() + self.deadline_ns  # a full transmit queue is tried again until then
         if self.periodic_sync:
             m.count_periodic_sync()
         else:
             m.send_sync()
+            self._sync_ns = self.clock.now_ns()
+        m.send_setpoints(controlwords, self.scale.to_counts(np.where(enabled, q, q_actual)))
         if self.cycle % self.heartbeat_every == 0:
             m.send_heartbeat()
         self.valves.apply(self._outputs, now)
@@ -332,6 +380,7 @@ class ControlLoop:
                 self._latch(FaultKind.STOP_REQUEST, cmd[1], now)
             elif what == "enable" and self.mode is Mode.DISABLED:
                 if self.fault is None:
+                    self._closing = False
                     self._start_enabling(now)
                 else:
                     log.warning("control: enable refused: %s is latched (reset)", self.fault)
@@ -342,6 +391,8 @@ class ControlLoop:
                 self.master.emcy.clear()
                 self._misses.clear()
                 self.master.restart(now)
+                self._host_seen = (self.host_calls, now)
+                self._closing = False
                 self._start_enabling(now)
             elif what == "disable":
                 self._disable()
@@ -352,12 +403,15 @@ class ControlLoop:
         self._enable_deadline = now + round(self.settings.enable_timeout * 1e9)
 
     def _disable(self) -> None:
+        """Carried out whatever latches meanwhile; the host, which asks this as it closes, is no longer watched.
+        Faulted: on to disabling once any stop the drives make themselves has had its time (_setpoints)."""
+        self._closing = True
         if self.mode in (Mode.HOLDING, Mode.MOVING):
             self._begin_ramp(Mode.DISABLING)
-        elif self.mode is not Mode.STOPPING:
-            self.mode = Mode.DISABLING
-        else:
+        elif self.mode is Mode.STOPPING:
             self._after_ramp = Mode.DISABLING
+        elif self.mode in (Mode.ENABLING, Mode.DISABLED):
+            self.mode = Mode.DISABLING
 
     def _velocity(self) -> tuple[np.ndarray, np.ndarray]:
         h = self._history
@@ -371,23 +425,38 @@ class ControlLoop:
         self._trajectory = None
         self.mode = Mode.STOPPING
 
+    def _drives_stop(self) -> None:
+        """Quick Stop to every drive, on their own ramp (0x6085, our acceleration); a disable waits until that
+        ramp has had its time and the drives' reports have caught up."""
+        self.mode = Mode.FAULTED
+        self._trajectory = None
+        n = 0
+        if self._history:
+            _, v = self._velocity()
+            n = StopRamp(self._history[-1], v, self.settings.limits.acceleration, self.period).n
+        self._disable_at = self.cycle + n + self.feedback_delay + 1
+
     def _latch(self, kind: FaultKind, message: str, now: int) -> None:
         if self.fault is not None:
             if kind not in self._also:
                 self._also.add(kind)
                 log.error("control: also %s: %s (latched: %s)", kind.value, message, self.fault)
             if kind in DRIVE_STOPS and self.mode is Mode.STOPPING:
-                self.mode = Mode.FAULTED
+                self._drives_stop()
             return
         self.fault = Fault(kind, message, self.cycle, now)
         self._also = {kind}
         self._outputs = self._outputs.safe()
-        if self.mode is Mode.STOPPING and kind not in DRIVE_STOPS:
-            self._after_ramp = Mode.FAULTED
-            reaction = f"the stop ramp goes on ({self._ramp.n - self._ramp.k} cycles), then hold"
+        if self.mode is Mode.DISABLING or (self.mode is Mode.DISABLED and self._closing):
+            reaction = "the disable goes on"
+        elif self.mode is Mode.STOPPING and kind not in DRIVE_STOPS:
+            if self._after_ramp is not Mode.DISABLING:
+                self._after_ramp = Mode.FAULTED
+            reaction = (f"the stop ramp goes on ({self._ramp.n - self._ramp.k} cycles), then "
+                        f"{'disable' if self._closing else 'hold'}")
         elif kind in DRIVE_STOPS or self.mode not in (Mode.HOLDING, Mode.MOVING) or len(self._history) < 2:
-            self.mode = Mode.FAULTED
-            reaction = "drives quick-stop themselves"
+            self._drives_stop()
+            reaction = "drives quick-stop themselves" + (", then disable" if self._closing else "")
         else:
             self._begin_ramp(Mode.FAULTED)
             reaction = f"stop ramp of {self._ramp.n} cycles, then hold"
@@ -421,11 +490,12 @@ class ControlLoop:
             elif m.nmt_state[node] != NMT_OPERATIONAL and now > m.nmt_grace_until:
                 st = m.nmt_state[node]
                 self._latch(FaultKind.HEARTBEAT, f"node {node}: NMT {NMT_NAMES.get(st, st)}", now)
+        grace = now <= m.nmt_grace_until  # after a reset: a drive back to operational may not have sent yet
         for j, age in enumerate(m.feedback_age):
-            if age > s.feedback_timeout:
+            if age > s.feedback_timeout and not grace:
                 self._latch(FaultKind.FEEDBACK_LOST,
                             f"joint {j + 1} (node {s.bus.nodes[j]}): no position for {age} cycles", now)
-        if m.io_node is not None and m.inputs_age > s.feedback_timeout:
+        if m.io_node is not None and m.inputs_age > s.feedback_timeout and not grace:
             self._latch(FaultKind.FEEDBACK_LOST, f"I/O node {m.io_node}: no inputs for {m.inputs_age} cycles", now)
         if self.valves.inputs().estop_released is False:
             self._latch(FaultKind.ESTOP, "e-stop pressed", now)
@@ -437,13 +507,20 @@ class ControlLoop:
                     self._latch(FaultKind.FOLLOWING_ERROR,
                                 f"joint {j + 1}: the drive reports its following error window exceeded", now)
             if len(self._history) == self._history.maxlen:
-                err = np.abs(q_actual - self._history[-FEEDBACK_DELAY])
+                err = np.abs(q_actual - self._history[-self.feedback_delay])
                 fresh = np.array(m.feedback_age) == 0
                 over = np.flatnonzero(fresh & (err > s.following_error))
                 if over.size:
                     j = over[0]
                     self._latch(FaultKind.FOLLOWING_ERROR,
                                 f"joint {j + 1}: following error {err[j]:.4f} rad > {s.following_error}", now)
+        if not self._closing:
+            calls, seen = self._host_seen
+            if self.host_calls != calls:
+                self._host_seen = (self.host_calls, now)
+            elif calls and now - seen > round(s.host_timeout * 1e9):
+                self._latch(FaultKind.HOST_TIMEOUT, f"host: the cell has not called in for {(now - seen) / 1e6:.0f} "
+                            f"ms (control.host_timeout {s.host_timeout * 1e3:.0f} ms)", now)
         if self.mode is Mode.ENABLING and now > self._enable_deadline:
             late = [f"joint {j + 1}: {st.value}" for j, st in enumerate(states) if st is not State.OPERATION_ENABLED]
             self._latch(FaultKind.ENABLE_TIMEOUT, "not enabled in time: " + ", ".join(late), now)
@@ -470,23 +547,20 @@ class ControlLoop:
             asked = all(cw == cia402.CW_ENABLE_OPERATION for cw in self._controlwords)
             enabled = asked and all(st is State.OPERATION_ENABLED for st in states)
             self._enabled_for = self._enabled_for + 1 if enabled else 0
-            if self._enabled_for > FEEDBACK_DELAY:
+            if self._enabled_for > self.feedback_delay:
                 self.mode, self._hold = Mode.HOLDING, q_actual
                 self._history.clear()
                 self._history.append(q_actual)
                 log.info("control: all drives enabled, holding")
             return cws, q_actual
+        if self.mode is Mode.FAULTED and self._closing and self.cycle >= self._disable_at:
+            self.mode = Mode.DISABLING
         if self.mode is Mode.DISABLING:
-            # A drive that no longer reports says nothing by its last statusword: it is not waited for (our
-            # heartbeat stops with this thread, and its own consumer then quick-stops it).
-            stale = [j for j, age in enumerate(self.master.feedback_age) if age > self.settings.feedback_timeout]
-            if all(st is not State.OPERATION_ENABLED or j in stale for j, st in enumerate(states)):
+            # Disabled: every drive reports, and none is energised. One that does not report cannot confirm: the
+            # disable goes on being sent (a bus back from bus-off delivers it), and close() says which did not.
+            if not self._undisabled(states):
                 self.mode = Mode.DISABLED
-                if stale:
-                    log.warning("control: drives disabled; no report from joint(s) %s, which stop on their own "
-                                "heartbeat watch", ", ".join(str(j + 1) for j in stale))
-                else:
-                    log.info("control: drives disabled")
+                log.info("control: drives disabled")
         if self.mode in (Mode.DISABLED, Mode.DISABLING):
             return [cia402.CW_DISABLE_VOLTAGE] * n, q_actual
         if self.mode is Mode.FAULTED:

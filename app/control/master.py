@@ -11,6 +11,7 @@ Two phases, one owner each:
 
 from __future__ import annotations
 
+import errno
 import logging
 import struct
 import threading
@@ -71,6 +72,8 @@ COB_INVALID, COB_NO_RTR = 0x8000_0000, 0x4000_0000  # PDO COB-ID bits 31 (not va
 ABSENT = (0x0602_0000, 0x0609_0011)  # SDO aborts: no such object, no such sub-index
 NMT_GRACE_HEARTBEATS = 2  # node heartbeats after a reset's NMT start before a not-operational one is a fault
 MODE_TIMEOUT = 0.5  # s: a drive may show a new mode of operation (0x6061) some ms after the write (0x6060)
+QUEUE_FULL = (errno.EAGAIN, errno.EWOULDBLOCK, errno.ENOBUFS)  # a transmit queue full for now, not a bus gone
+SEND_RETRY = 50e-6  # s between tries of such a send
 
 
 @dataclass(frozen=True)
@@ -131,6 +134,9 @@ class Master:
         self.emcy: list[Emcy] = []
         self.bus_error: str | None = None
         self.bits = 0.0  # on the wire, sent and received, since the last reset_load()
+        self.send_by = 0  # time.monotonic_ns() until which a full transmit queue is tried again (the loop sets it)
+        self.tx_busy = 0  # sends a full transmit queue refused for a moment
+        self._wall = 0.0  # time.time() at this poll: how long a frame waited, by its stamp
         self._handlers = self._dispatch()
         self._sync = can.Message(arbitration_id=SYNC_ID, data=b"", is_extended_id=False)
         self._heartbeat = can.Message(arbitration_id=0x700 + s.master_node, data=bytes([NMT_OPERATIONAL]),
@@ -358,7 +364,10 @@ class Master:
         def on_heartbeat(msg: can.Message, now: int) -> None:
             if msg.data:
                 self.nmt_state[node_id] = msg.data[0] & 0x7F
-                self.heartbeat_ns[node_id] = now
+                # At its arrival (the bus's stamp, the kernel's on SocketCAN), not when this poll read it: a
+                # heartbeat that waited a period in the socket is a period older.
+                waited = self._wall - msg.timestamp if msg.timestamp else 0.0
+                self.heartbeat_ns[node_id] = now - round(min(max(waited, 0.0), self.settings.period) * 1e9)
         return on_heartbeat
 
     def _emcy_handler(self, node_id: int) -> Callable[[can.Message, int], None]:
@@ -377,6 +386,7 @@ class Master:
     def poll(self) -> None:
         """Take every frame that arrived since the last poll into the per-node state."""
         now = self.clock.now_ns()
+        self._wall = time.time()
         self.feedback_age = [a + 1 for a in self.feedback_age]
         self.inputs_age += 1
         handlers = self._handlers
@@ -398,14 +408,26 @@ class Master:
                 handler(msg, now)
 
     def _send(self, msg: can.Message) -> bool:
-        try:
-            self.bus.send(msg, timeout=0.0)
-        except can.CanError as e:
-            if self.bus_error is None:
-                self.bus_error = f"send failed (bus-off?): {e}"
-            return False
-        self.bits += frame_bits(msg.dlc)
-        return True
+        """A full transmit queue (EAGAIN, ENOBUFS) is counted and tried again until send_by (time.monotonic_ns);
+        a frame still refused then, or a real failure, is a bus fault."""
+        while True:
+            try:
+                self.bus.send(msg, timeout=0.0)
+            except can.CanError as e:
+                if getattr(e, "error_code", None) in QUEUE_FULL:
+                    self.tx_busy += 1
+                    if time.monotonic_ns() < self.send_by:
+                        time.sleep(SEND_RETRY)
+                        continue
+                    why = ("setpoints not sent within the deadline: the transmit queue stayed full (txqueuelen "
+                           "of the interface?)")
+                else:
+                    why = f"send failed (bus-off?): {e}"
+                if self.bus_error is None:
+                    self.bus_error = why
+                return False
+            self.bits += frame_bits(msg.dlc)
+            return True
 
     def restart(self, now: int) -> None:
         """NMT start to every node (one whose communication was reset is pre-operational until told), and

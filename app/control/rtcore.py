@@ -20,6 +20,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import logging
+import os
 import socket
 import threading
 import time
@@ -34,7 +35,7 @@ from canopen.emcy import EmcyError
 from app.control import cia402
 from app.control.clock import Clock
 from app.control.fdbus import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG
-from app.control.loop import ControlError, Mode, Status, wait_for
+from app.control.loop import ControlError, Mode, Status, report_disable, wait_for
 from app.control.master import NMT_GRACE_HEARTBEATS, NMT_START, Master
 from app.control.settings import ControlSettings
 from app.control.supervisor import Fault, FaultKind
@@ -48,11 +49,12 @@ LIBRARY = Path(__file__).with_name("_rtcore.so")
 MAXJ, MAXNODES, MAXWARN = 8, 9, 32
 CORE_PRIORITY = 80  # SCHED_FIFO of the core where [control] realtime_priority leaves it 0: it works µs a period
 MAX_SECONDS = 60.0  # the longest trajectory one play() may hand the core
+PASS_PER_CYCLE = 8  # pass-through frames (SDO, NMT) the core sends a cycle at most, after its own (_rtcore.c)
 # The order of the C enums.
 MODES = (Mode.DISABLED, Mode.ENABLING, Mode.HOLDING, Mode.MOVING, Mode.STOPPING, Mode.FAULTED, Mode.DISABLING)
 KINDS = (None, FaultKind.STOP_REQUEST, FaultKind.ESTOP, FaultKind.DRIVE_FAULT, FaultKind.EMCY, FaultKind.HEARTBEAT,
          FaultKind.FEEDBACK_LOST, FaultKind.FOLLOWING_ERROR, FaultKind.MISSED_DEADLINES, FaultKind.BUS_OFF,
-         FaultKind.INVALID_SETPOINT, FaultKind.ENABLE_TIMEOUT)
+         FaultKind.INVALID_SETPOINT, FaultKind.ENABLE_TIMEOUT, FaultKind.HOST_TIMEOUT)
 
 _i32, _i64, _f64 = ctypes.c_int32, ctypes.c_int64, ctypes.c_double
 
@@ -66,16 +68,18 @@ class RtConfig(ctypes.Structure):
                 ("enable_timeout_ns", _i64), ("refresh_ns", _i64), ("nmt_grace_ns", _i64),
                 ("heartbeat_every", _i32), ("feedback_timeout", _i32), ("max_missed", _i32),
                 ("missed_window", _i32), ("send_sync", _i32), ("priority", _i32), ("safe_clear", _i32),
-                ("io_estop_bit", _i32), ("n_warnings", _i32), ("warnings", _i32 * MAXWARN), ("capacity", _i32)]
+                ("io_estop_bit", _i32), ("n_warnings", _i32), ("warnings", _i32 * MAXWARN), ("capacity", _i32),
+                ("host_timeout_ns", _i64)]
 
 
 class RtStatus(ctypes.Structure):
     _fields_ = [("mode", _i32), ("fault_kind", _i32), ("also", _i32), ("running", _i32), ("rt_granted", _i32),
                 ("died", _i32), ("fault_cycle", _i64), ("fault_time_ns", _i64), ("cycle", _i64),
-                ("missed", _i64), ("count", _i64), ("syncs", _i64), ("send_errors", _i64),
+                ("missed", _i64), ("count", _i64), ("syncs", _i64), ("send_errors", _i64), ("tx_busy", _i64),
                 ("q_command", _f64 * MAXJ), ("q_actual", _f64 * MAXJ), ("statusword", _i32 * MAXJ),
                 ("feedback_age", _i32 * MAXJ), ("outputs", _i32), ("inputs", _i32), ("inputs_age", _i32),
-                ("nmt_state", _i32 * MAXNODES), ("bits", _f64), ("fault_msg", ctypes.c_char * 256)]
+                ("nmt_state", _i32 * MAXNODES), ("bits", _f64), ("mem_locked", _i32), ("closing", _i32),
+                ("fault_msg", ctypes.c_char * 256)]
 
 
 class RtEmcy(ctypes.Structure):
@@ -122,7 +126,9 @@ def _load() -> None:
             ("rt_play", [p, ctypes.POINTER(_f64), ctypes.c_int], ctypes.c_int),
             ("rt_set_outputs", [p, _i32], None), ("rt_request_stop", [p, ctypes.c_char_p, _i64], None),
             ("rt_reset", [p, _i64], ctypes.c_int), ("rt_disable", [p], None),
-            ("rt_inject_stall", [p, _i64], None),
+            ("rt_inject_stall", [p, _i64], ctypes.c_int), ("rt_inject_busy", [p, ctypes.c_int], ctypes.c_int),
+            ("rt_host_alive", [p], None),
+            ("rt_check_config", [ctypes.POINTER(RtConfig), ctypes.c_char_p, ctypes.c_int], ctypes.c_int),
             ("rt_send", [p, ctypes.c_uint32, ctypes.c_int, ctypes.c_char_p], ctypes.c_int),
             ("rt_recv", [p, ctypes.POINTER(RtFrame), ctypes.POINTER(_i64), _i64], ctypes.c_int),
             ("rt_emcy_take", [p, ctypes.POINTER(RtEmcy), ctypes.c_int], ctypes.c_int),
@@ -200,7 +206,9 @@ def _config(settings: ControlSettings) -> RtConfig:
     c.enable_timeout_ns = round(s.enable_timeout * 1e9)
     c.refresh_ns = round(s.valves.refresh * 1e9)
     c.nmt_grace_ns = round(NMT_GRACE_HEARTBEATS * b.node_heartbeat * 1e9)
-    c.heartbeat_every = max(1, int(b.master_heartbeat / s.period + 1e-9))
+    # A period that is not positive is the core's to refuse, by name (rt_check_config).
+    per = s.period if s.period > 0 else float("inf")
+    c.heartbeat_every = max(1, int(b.master_heartbeat / per + 1e-9))
     c.feedback_timeout = s.feedback_timeout
     c.max_missed = s.max_missed_deadlines
     c.missed_window = s.missed_deadline_window
@@ -211,12 +219,13 @@ def _config(settings: ControlSettings) -> RtConfig:
     c.n_warnings = len(b.emcy_warnings)
     for k, code in enumerate(b.emcy_warnings):
         c.warnings[k] = code
-    c.capacity = max(2, round(MAX_SECONDS / s.period) + 2)
+    c.capacity = max(2, round(MAX_SECONDS / per) + 2)
+    c.host_timeout_ns = round(s.host_timeout * 1e9)
     return c
 
 
 class Core:
-    """One core on one descriptor (borrowed: the bus that owns it closes it, after this)."""
+    """One core on one descriptor (its own duplicate: the bus that owns `fd` may close it when it likes)."""
 
     def __init__(self, settings: ControlSettings, fd: int) -> None:
         why = why_not()
@@ -225,9 +234,12 @@ class Core:
         self.lib = _lib
         self.settings = settings
         self.config = _config(settings)
+        refusal = ctypes.create_string_buffer(200)
+        if self.lib.rt_check_config(ctypes.byref(self.config), refusal, len(refusal)):
+            raise ControlError(f"the real-time core refuses its configuration: {refusal.value.decode()}")
         self.handle = self.lib.rt_create(ctypes.byref(self.config), fd)
         if not self.handle:
-            raise ControlError("the real-time core: out of memory or a configuration it cannot take")
+            raise ControlError(f"the real-time core: no memory, or descriptor {fd} cannot be duplicated")
         # Freed with this object (a status read after close() still finds the last snapshot); not at the
         # interpreter's exit, where a daemon thread may still be inside a call.
         weakref.finalize(self, self.lib.rt_destroy, self.handle).atexit = False
@@ -350,6 +362,12 @@ class CoreLoop:
             raise ControlError("the real-time core's thread did not start")
         self.core.granted = bool(granted)
         self._started = True
+        locked = self.core.status().mem_locked
+        if locked > 0:
+            log.info("control: the process's memory is locked (mlockall): no page of it is swapped out")
+        else:
+            log.warning("control: mlockall refused (%s): a page the core touches may be swapped out; give the "
+                        "service LimitMEMLOCK=infinity", os.strerror(-locked))
         prio = self.core.config.priority
         if granted:
             log.info("control: the real-time core streams at SCHED_FIFO %d, off the GIL", prio)
@@ -409,9 +427,20 @@ class CoreLoop:
         self.master.bus.send(can.Message(arbitration_id=0x000, data=bytes([NMT_START, 0]), is_extended_id=False))
         self.core.lib.rt_reset(self.core.handle, self.clock.now_ns())
 
+    def host_alive(self) -> None:
+        """The cell calls in, once a step: the core's host watchdog (control.host_timeout) counts from here."""
+        self.core.lib.rt_host_alive(self.core.handle)
+
     def inject_stall(self, seconds: float) -> None:
-        """Fault injection (the twin's catalogue): every cycle's RPDOs leave `seconds` late."""
-        self.core.lib.rt_inject_stall(self.core.handle, round(seconds * 1e9))
+        """Fault injection (the twin's catalogue): every cycle's frames leave `seconds` late. Refused on the
+        line's CAN_RAW socket."""
+        if self.core.lib.rt_inject_stall(self.core.handle, round(seconds * 1e9)) != 0:
+            raise ControlError("fault injection is the twin's: refused on a CAN socket")
+
+    def inject_busy(self, sends: int) -> None:
+        """Fault injection: the next `sends` sends find the transmit queue full (negative: every one)."""
+        if self.core.lib.rt_inject_busy(self.core.handle, sends) != 0:
+            raise ControlError("fault injection is the twin's: refused on a CAN socket")
 
     # ---- status -------------------------------------------------------------------------------------
 
@@ -492,15 +521,36 @@ class CoreLoop:
     def wait_for(self, predicate: Callable[[Status], bool], timeout: float) -> Status:
         return wait_for(lambda: self.status, predicate, timeout)
 
-    def close(self, timeout: float = 3.0) -> None:
-        """Bring the arm to rest, disable the drives, end the core's thread and let go of the descriptor."""
+    def disable(self) -> None:
+        """Bring the arm to rest and disable every drive, carried out whatever latches meanwhile (the host
+        watchdog no longer watches: the host asks this as it closes)."""
+        self.core.lib.rt_disable(self.core.handle)
+
+    def undisabled(self) -> tuple[int, ...]:
+        """The joints (1-based) whose drives have not confirmed that they are disabled: not reporting, or
+        energised (none once the loop is disabled)."""
+        s = self.core.status()
+        if MODES[s.mode] is Mode.DISABLED:
+            return ()
+        return tuple(j + 1 for j in range(len(self.settings.bus.nodes))
+                     if s.feedback_age[j] > self.settings.feedback_timeout
+                     or cia402.state_of(s.statusword[j]) in cia402.ENERGISED)
+
+    def close(self, timeout: float = 3.0) -> tuple[int, ...]:
+        """Bring the arm to rest, disable the drives (whatever latches meanwhile), end the core's thread and let
+        go of the descriptor: the joints (1-based) whose drives did not confirm within `timeout` s that they
+        are disabled."""
         if self.core.closed:
-            return
+            return ()
+        unconfirmed: tuple[int, ...] = ()
         if self._started:
-            self.core.lib.rt_disable(self.core.handle)
+            self.disable()
             try:
                 self.wait_for(lambda s: s.mode is Mode.DISABLED, timeout)
-            except TimeoutError as e:
-                log.warning("control: closing without an orderly disable: %s", e)
+            except TimeoutError:
+                pass
+            unconfirmed = self.undisabled()
             self._started = False
+            report_disable(unconfirmed, self.status)
         self.core.close()
+        return unconfirmed

@@ -16,6 +16,7 @@ SYNC_SOURCES = ("auto", "loop", "periodic")
 RT_CORES = ("auto", "c", "python")
 VALVE_BACKENDS = ("canopen", "gpio")
 INT32 = 2**31
+HOST_TIMEOUT = 0.5  # s: [control] host_timeout where a file has none
 
 
 def _node_ids(r: Reader, key: str, n: int) -> tuple[int, ...]:
@@ -128,6 +129,7 @@ class ControlSettings:
     realtime_priority: int  # SCHED_FIFO priority of the control thread; 0 = leave the scheduler alone
     gil_switch_interval: float  # s: sys.setswitchinterval for the whole process while the loop runs
     rt_core: str = "auto"  # the setpoint stream: "c" (app.control.rtcore), "python" (app.control.loop), "auto"
+    host_timeout: float = HOST_TIMEOUT  # s: the longest the cell may go without calling in, once it has
 
     @property
     def period(self) -> float:
@@ -160,6 +162,7 @@ class ControlSettings:
             realtime_priority=c.integer("realtime_priority", minimum=0),
             gil_switch_interval=c.number("gil_switch_interval", positive=True),
             rt_core=_choice(c, "rt_core", RT_CORES),
+            host_timeout=c.number("host_timeout", positive=True) if c.has("host_timeout") else HOST_TIMEOUT,
         )
 
 

@@ -27,6 +27,7 @@ class FaultKind(enum.Enum):
     BUS_OFF = "bus_off"
     INVALID_SETPOINT = "invalid_setpoint"
     ENABLE_TIMEOUT = "enable_timeout"
+    HOST_TIMEOUT = "host_timeout"  # the cell (the stream's host) has not called in within control.host_timeout
 
 
 # Faults that leave us unable to play a ramp in time or at all: the drives stop themselves on their own
