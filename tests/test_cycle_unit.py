@@ -28,6 +28,7 @@ class FakeArm:
         self.valves: list[tuple[str, bool]] = []
         self.empty = False  # the jaws' closed-on-nothing switch
         self.fault_cause: str | None = None
+        self.stopped: list[str] = []  # the controlled stops asked for, with their causes
         self.played = 0
 
     def play(self, traj) -> None:
@@ -46,6 +47,12 @@ class FakeArm:
 
     def gripper_closed_empty(self) -> bool | None:
         return self.empty
+
+    def stop(self, cause: str) -> None:
+        """As the loop does: the stop latches as the arm's fault (until the operator's reset clears it)."""
+        self.stopped.append(cause)
+        self.until = self.now
+        self.fault_cause = self.fault_cause or f"stop_request: {cause}"
 
     def fault(self) -> str | None:
         return self.fault_cause
@@ -107,13 +114,14 @@ def _run(cycle, fake: FakeArm, t0: float, until, limit_s: float = 20.0) -> float
 def test_one_cutting_goes_through_every_phase_with_the_valves_in_order(rig):
     cycle, fake, tracks, book = rig
     cycle.start(0.0)
-    assert cycle.state == "homing" and fake.valves == [("belt", True)]
+    assert cycle.state == "homing" and fake.valves == [("gripper", False), ("push", False), ("belt", True)]
     seen = []
     t = _run(cycle, fake, 0.0, lambda: (seen.append(cycle.phase) if not seen or seen[-1] != cycle.phase else None)
              or bool(cycle.records))
     assert [p for p in seen if p != Phase.WAIT] == [Phase.HOMING, Phase.APPROACH, Phase.CLOSING, Phase.TRANSFER,
                                                     Phase.PUSHING, Phase.OPENING, Phase.RELEASED]
-    assert fake.valves == [("belt", True), ("gripper", True), ("push", True), ("gripper", False), ("push", False)]
+    assert fake.valves == [("gripper", False), ("push", False), ("belt", True), ("gripper", True), ("push", True),
+                           ("gripper", False), ("push", False)]
     rec = cycle.records[0]
     assert rec.outcome == "planted" and rec.track == 0 and tracks.retired == [0]  # the most downstream first
     assert book.state[rec.cell] == PLANTED and rec.t_start < rec.t_grasp < rec.t_insert <= t
@@ -139,7 +147,7 @@ def test_a_fault_before_the_push_gives_the_tray_cell_back(rig):
     cycle, fake, tracks, book = rig
     cycle.start(0.0)
     t = _run(cycle, fake, 0.0, lambda: cycle.phase == Phase.TRANSFER)
-    cell = cycle.records[0].cell if cycle.records else cycle._cur_cell
+    cell = cycle.in_hand.cell
     assert book.state[cell] == RESERVED
     fake.fault_cause = "following_error: joint 2"
     _run(cycle, fake, t, lambda: cycle.state == "fault", 1.0)
@@ -211,3 +219,104 @@ def test_the_next_approach_is_bent_while_the_arm_is_busy_unless_the_belt_must_st
     later.command(now + 2 * cc.bend_s, False)
     cycle.targets.intercept(t, fake.q, now + 1.5, now, (later, now + 2 * cc.bend_s), bend=True)
     assert len(searches) == 3
+
+
+# ---- the cycle's own faults: each through the one fault path -------------------------------------------------
+
+def _stopped_safely(cycle, fake, tracks, cause: str, t: float) -> None:
+    assert cycle.state == "fault" and fake.stopped == [cause]  # the controlled stop, with the cause
+    assert not tracks.belt.commanded(t) and not tracks.belt.scheduled(t)  # the belt stands
+    assert cycle.in_hand is None and cycle.next_target is None and cycle.phase == Phase.NONE
+
+
+def _reset_and_plant_the_next(cycle, fake, book, t: float) -> None:
+    fake.fault_cause = None  # the operator's reset of the loop
+    cycle.reset()
+    assert cycle.state == "idle"
+    n = book.count(PLANTED)
+    cycle.start(t)
+    assert ("gripper", False) in fake.valves[-3:]  # start opens the jaws, whatever the fault left them at
+    _run(cycle, fake, t, lambda: book.count(PLANTED) == n + 1, 30.0)
+    assert cycle.state == "running" and book.count(RESERVED) == 0
+
+
+def test_no_collision_free_transfer_stops_the_cell_records_the_cutting_and_gives_its_cell_back(rig):
+    cycle, fake, tracks, book = rig
+    transfer = cycle.transfer
+    cycle.transfer = lambda *a: None
+    cycle.start(0.0)
+    t = _run(cycle, fake, 0.0, lambda: cycle.state == "fault")
+    cause = "no collision-free transfer to tray cell 0"
+    _stopped_safely(cycle, fake, tracks, cause, t)
+    rec = cycle.records[-1]
+    assert rec.outcome == "fault" and rec.fault == cause and rec.cell == 0
+    assert book.state[0] == EMPTY  # nothing went into it
+    assert ("push", True) not in fake.valves  # the jaws held the cutting; nothing was pushed
+    cycle.transfer = transfer
+    _reset_and_plant_the_next(cycle, fake, book, t + 1.0)
+
+
+def test_no_clear_way_home_is_a_fault_through_the_same_stop(rig):
+    from app.planning.errors import Collision
+
+    cycle, fake, tracks, book = rig
+    plan_to = cycle.motion.plan_to
+
+    def blocked(q, goal):
+        raise Collision("tool", "tray", 0.2, q)
+
+    cycle.motion.plan_to = blocked
+    cycle.start(0.0)
+    _stopped_safely(cycle, fake, tracks, "no clear way home: tool would touch tray at t = 0.200 s "
+                    f"(q = {[round(float(v), 3) for v in fake.q]})", 0.0)
+    assert cycle.records == [] and book.count(RESERVED) == 0
+    cycle.motion.plan_to = plan_to
+    _reset_and_plant_the_next(cycle, fake, book, 0.1)
+
+
+def test_a_planning_error_mid_cycle_is_a_fault_not_a_crash(rig):
+    from app.planning.errors import NoPath
+
+    cycle, fake, tracks, book = rig
+    transfer = cycle.transfer
+
+    def stalls(*a):
+        raise NoPath("the path stalls at s = 0.41")
+
+    cycle.transfer = stalls
+    cycle.start(0.0)
+    t = _run(cycle, fake, 0.0, lambda: cycle.state == "fault")
+    cause = "planning: the path stalls at s = 0.41"
+    _stopped_safely(cycle, fake, tracks, cause, t)
+    assert cycle.records[-1].fault == cause and book.state[cycle.records[-1].cell] == EMPTY
+    cycle.transfer = transfer
+    _reset_and_plant_the_next(cycle, fake, book, t + 1.0)
+
+
+def test_a_tray_book_that_cannot_be_written_stops_the_cell_and_loses_nothing(rig, monkeypatch):
+    import json
+
+    cycle, fake, tracks, book = rig
+    save = TrayBook.save
+    full = {"on": False}
+
+    def maybe_full(self):
+        if full["on"]:
+            raise OSError(28, "No space left on device")
+        save(self)
+
+    monkeypatch.setattr(TrayBook, "save", maybe_full)
+    cycle.start(0.0)
+    t = _run(cycle, fake, 0.0, lambda: cycle.phase == Phase.OPENING)
+    full["on"] = True  # the disk fills while the jaws open on the first cutting
+    t = _run(cycle, fake, t, lambda: cycle.state == "fault")
+    cause = "the tray book could not be written: [Errno 28] No space left on device"
+    _stopped_safely(cycle, fake, tracks, cause, t)
+    rec = cycle.records[-1]
+    assert rec.outcome == "planted" and rec.fault == cause  # it went in: the record says so, and why the cell stopped
+    assert book.state[rec.cell] == PLANTED  # in memory; the file still has the book before it
+    assert json.loads(book.path.read_text())["cells"][rec.cell] == RESERVED
+    full["on"] = False
+    _reset_and_plant_the_next(cycle, fake, book, t + 1.0)
+    on_disk = json.loads(book.path.read_text())["cells"]
+    assert on_disk.count(PLANTED) == 2 and on_disk[rec.cell] == PLANTED  # the next write had both

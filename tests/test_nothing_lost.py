@@ -165,9 +165,13 @@ def test_a_full_disk_mid_tray_ends_in_the_controlled_stop_with_valves_safe(tmp_p
         real(path, data)
 
     monkeypatch.setattr(traybook, "write_atomic", fill_up)
-    with pytest.raises(OSError, match="No space"):
-        sim_cell.run(cfg, detector, sim_cell.SimConfig(cuttings=2, seed=3, unfit=0.0), tmp_path / "w", progress=False)
+    rep = sim_cell.run(cfg, detector, sim_cell.SimConfig(cuttings=2, seed=3, unfit=0.0), tmp_path / "w",
+                       progress=False)
     assert seen == {"cylinder": False, "belt": False, "mode": Mode.FAULTED}
+    # The cutting went in; the cell stopped with the cause, and the record says both.
+    rec = json.loads((tmp_path / "w" / "traybook.json").read_text())
+    assert rec["cells"].count("planted") == 0  # the disk was full: the book on it is the one before
+    assert rep["planted"] == 1 and "No space left on device" in rep["fault"]
 
 
 # ---- the control socket ---------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from app import config
-from app.cell.traybook import EMPTY, PLANTED, RESERVED
+from app.cell.traybook import EMPTY, FAILED, PLANTED, RESERVED
 from app.cli import DEFAULT_WEIGHTS
 from app.control.loop import Mode
 from app.control.supervisor import FaultKind
@@ -75,7 +75,7 @@ def test_a_camera_lost_mid_transfer_ends_in_the_controlled_stop_with_valves_safe
     cycles0 = r.cell.loop.timing.count
     assert r.until(lambda: r.cycle.phase == "transfer" or r.cycle.state == "fault", WALL_LIMIT_S)
     assert r.cycle.phase == "transfer", (r.cell.loop.status.fault, _stream(r, cycles0))
-    cell_of_cutting = r.cycle._cur_cell
+    cell_of_cutting = r.cycle.in_hand.cell
     assert r.book.state[cell_of_cutting] == RESERVED
     r.camera.failed = "the camera's cable came loose (test)"
     assert r.until(lambda: r.cycle.state == "fault" and r.cell.loop.status.mode is not Mode.STOPPING, 10.0)
@@ -84,8 +84,8 @@ def test_a_camera_lost_mid_transfer_ends_in_the_controlled_stop_with_valves_safe
     assert st.mode is Mode.FAULTED  # the stop ramp ended: the drives hold in quick stop
     assert not st.valves.cylinder_extended and not st.valves.belt_running
     assert st.valves.gripper_closed  # the jaws keep the cutting they hold
-    if r.cycle.phase in ("approach", "closing", "transfer"):
-        assert r.book.state[cell_of_cutting] == EMPTY  # nothing went into that cell: it is given back
-        assert r.book.count(RESERVED) == 0
-    else:  # on a loaded machine perception may notice only once the push began: the cutting may be in it
-        assert r.book.state[cell_of_cutting] == RESERVED, r.cycle.phase
+    rec = r.cycle.records[-1]  # the cutting in hand, recorded with the cause
+    assert rec.cell == cell_of_cutting and rec.outcome == "fault" and "camera" in rec.fault
+    # Nothing went into that cell: it is given back; on a loaded machine perception may notice only once the push
+    # began, and a cell the cut end went into is marked failed. Never left reserved.
+    assert r.book.state[cell_of_cutting] in (EMPTY, FAILED) and r.book.count(RESERVED) == 0

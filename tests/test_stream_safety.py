@@ -107,6 +107,23 @@ def test_a_fault_while_closing_still_ends_with_every_drive_disabled(settings, cf
 
 
 @pytest.mark.parametrize("kind", STREAMS)
+def test_a_drive_counts_as_disabled_only_once_it_reports_so(settings, cfg, kind):
+    rig = _rig(settings, cfg, kind)
+    try:
+        rig.loop.request_stop("test: faulted, the drives holding in Quick Stop Active")
+        rig.wait_for(lambda st: st.mode is Mode.FAULTED, 1.0)
+        rig.advance(0.05)
+        assert all(d.state is State.QUICK_STOP_ACTIVE for d in rig.sim.drives)
+        rig.loop.disable()
+        rig.step(2)  # Disable Voltage sent; the drives' reports of it are not in yet
+        assert rig.loop.status.mode is Mode.DISABLING and rig.loop.undisabled() == (1, 2, 3, 4, 5, 6)
+        st = rig.wait_for(lambda st: st.mode is Mode.DISABLED, 0.1)
+        assert _energised(rig) == [] and st.fault.kind is FaultKind.STOP_REQUEST
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize("kind", STREAMS)
 def test_a_bus_that_stays_off_leaves_the_close_naming_every_drive_that_did_not_confirm(settings, cfg, kind):
     rig = _rig(settings, cfg, kind)
     try:
@@ -374,14 +391,14 @@ def test_pass_through_frames_go_after_the_cycles_own_and_a_few_a_cycle(settings,
 # ---- after a reset ------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("kind", STREAMS)
-def test_a_drive_that_takes_12_ms_to_come_back_after_a_reset_does_not_fail_it(settings, cfg, kind):
+def test_a_drive_slow_to_come_back_after_a_reset_does_not_fail_it(settings, cfg, kind):
     rig = _rig(settings, cfg, kind)
     try:
         rig.loop.request_stop("test: a stop, then reset")
         rig.wait_for(lambda st: st.mode is Mode.FAULTED, 1.0)
         rig.loop.reset()
-        rig.sim.lose_link(2)  # J3's drive silent while it comes back to operational
-        rig.advance(0.012)
+        rig.sim.lose_link(2)  # J3's drive silent for 20 ms while it comes back to operational (grace: 40 ms)
+        rig.advance(0.020)
         rig.sim.heal()
         st = rig.wait_for(lambda st: st.mode is Mode.HOLDING, 1.0)
         assert st.fault is None
@@ -464,3 +481,28 @@ def test_the_twins_fault_injection_is_refused_on_a_can_socket(settings):
         core.close()
     finally:
         can_sock.close()
+
+
+@pytest.mark.parametrize("kind", STREAMS)
+def test_after_a_fault_and_reset_a_valve_change_starts_from_the_safe_outputs(settings, cfg, kind):
+    """The cell's arm keeps the outputs it asked for: after a fault the loop made them safe, and the first change
+    after the reset must not extend the cylinder or run the belt again because they were on before the fault."""
+    from app.cell.arm import LoopArm
+
+    rig = _rig(settings, cfg, kind)
+    try:
+        arm = LoopArm(rig.loop)
+        for name in ("gripper", "push", "belt"):
+            arm.set_valve(name, True)
+        rig.advance(0.02)
+        rig.loop.request_stop("test: a fault mid-push")
+        rig.wait_for(lambda st: st.mode is Mode.FAULTED, 1.0)
+        arm.stop("test: a fault mid-push")  # what the cycle's one fault path asks of the arm
+        rig.loop.reset()
+        rig.wait_for(lambda st: st.mode is Mode.HOLDING and st.fault is None, 1.0)
+        arm.set_valve("gripper", False)  # start opens the jaws
+        rig.advance(0.02)
+        assert not rig.loop.status.valves.cylinder_extended and not rig.loop.status.valves.belt_running
+        assert rig.sim.io.outputs == 0
+    finally:
+        rig.close()

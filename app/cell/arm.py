@@ -43,6 +43,12 @@ class LoopArm:
         self._outputs = replace(self._outputs, **{VALVE_FIELDS[name]: on})
         self.loop.set_valves(self._outputs)
 
+    def stop(self, cause: str) -> None:
+        if self.loop.status.fault is None:
+            self.loop.request_stop(cause)
+        # What the loop's fault left at the valves: a later change starts from there, not from before the fault.
+        self._outputs = self._outputs.safe()
+
     def gripper_closed_empty(self) -> bool | None:
         return self.loop.status.inputs.gripper_closed
 

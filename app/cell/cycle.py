@@ -32,7 +32,7 @@ from app.cell.grading import Grader, GradingConfig
 from app.cell.motion import Motion
 from app.cell.targets import Choice, Targets
 from app.cell.transfer import Ranked, Transfers
-from app.cell.traybook import TrayBook, TrayFull
+from app.cell.traybook import RESERVED, TrayBook, TrayFull
 from app.config import CellConfig, ConfigError
 from app.kinematics.fk import fk
 from app.kinematics.model import ArmModel
@@ -102,6 +102,10 @@ class Arm(Protocol):
 
     def gripper_closed_empty(self) -> bool | None:
         """The jaws' closed-on-nothing switch, where fitted (None where not)."""
+
+    def stop(self, cause: str) -> None:
+        """The controlled stop with `cause` (the arm ramped to rest and held, the valves safe: the jaws keep
+        what they hold); nothing more where the arm has faulted already."""
 
     def fault(self) -> str | None:
         """The latched fault's cause, or None."""
@@ -197,6 +201,7 @@ class CuttingRecord:
     rank_s: float = math.nan  # s computing the transfer's candidates, while the arm went for the cutting
     tracks_stamp: float = math.nan  # stamp of the newest frame in the tracks when the jaws closed
     retry: bool = False  # missed, and to be gone for again (its track disturbed, a target once more)
+    fault: str = ""  # the fault that ended the cycle while this cutting was in hand
     # s: per leg (approach, transfer) the longer of the joints' rest-to-rest time and the TCP's straight line at
     # its speed limit, plus the valves' times; lower_bound_joint_s counts the joints alone
     lower_bound_s: float = math.nan
@@ -236,12 +241,12 @@ class Cycle:
         self.sink = sink or NullSink()
         self._now = 0.0
         self._state = IDLE
+        self.fault: str | None = None  # the cause of the fault the cycle is in
         self.phase = Phase.NONE
         self.records: list[CuttingRecord] = []
         self._deadline = 0.0
         self._next: Choice | None = None
         self._cur: CuttingRecord | None = None
-        self._cur_cell: int | None = None
         self._taken: set[int] = set()
         self._attempts: dict[int, int] = {}
         self._retry_at = 0.0
@@ -276,13 +281,16 @@ class Cycle:
     # Operator commands.
     def start(self, now: float) -> None:
         if self.state == IDLE:
+            self._now = now
             try:
                 home = self.motion.plan_to(self.arm.joints(), self.model.home)
             except PlanningError as e:
-                self._state = FAULT
-                self.sink.state(now, FAULT, f"no clear way home: {e}")
-                log.error("fault: no clear way home: %s", e)
+                self._fault(now, f"no clear way home: {e}")
                 return
+            # The jaws open and the cylinder in, whatever a fault left them at (a cutting held through a fault is
+            # the operator's to take out before the reset, README "Faults").
+            self.arm.set_valve("gripper", False)
+            self.arm.set_valve("push", False)
             self.state, self.phase = HOMING, Phase.HOMING
             self._go(home, now)
             self._belt_now(now, True)
@@ -305,7 +313,7 @@ class Cycle:
 
     def reset(self) -> None:
         if self.state == FAULT and self.arm.fault() is None:
-            self.state, self.phase, self._next = IDLE, Phase.NONE, None
+            self.state, self.fault = IDLE, None
             log.info("reset")
 
     def tray_replaced(self) -> None:
@@ -333,18 +341,46 @@ class Cycle:
         self._now = now
         cause = self.arm.fault()
         if cause and self.state != FAULT:
-            # The book first: whoever sees the fault (the operator's status, another thread) sees it right.
-            if self._cur_cell is not None and self.phase in (Phase.APPROACH, Phase.CLOSING, Phase.TRANSFER):
-                # Nothing went into the tray yet: the cut end enters the medium only with the push.
-                self.book.release(self._cur_cell)
-            self._state = FAULT
-            self.sink.state(now, FAULT, cause)
-            self.belt.command(now, False)  # the controlled stop stopped it
-            self._belt_on = False
-            log.error("fault: %s", cause)
+            self._fault(now, cause)
             return
         if self.state in (IDLE, FAULT):
             return
+        try:
+            self._advance(now)
+        except PlanningError as e:  # a plan the cycle could not make, mid-cycle
+            self._fault(now, f"planning: {e}")
+        except OSError as e:  # the tray book could not be written (app.files: the previous book stands)
+            self._fault(now, f"the tray book could not be written: {e}")
+
+    def _fault(self, now: float, cause: str) -> None:
+        """Every fault ends here, the arm's (latched by the control loop) and the cycle's own: the controlled stop
+        (the arm ramped to rest and held; the belt stopped, the cylinder retracted; the jaws keep what they hold),
+        the cutting in hand recorded with the cause and its tray cell given back where nothing went into it,
+        and nothing left for reset() or the next cutting to trip on."""
+        self.arm.stop(cause)
+        self.belt.command(now, False)
+        self._belt_on = False
+        rec = self._cur
+        if rec is not None:
+            rec.fault, rec.t_end = cause, now
+            rec.outcome = rec.outcome or "fault"
+            try:  # the book first: whoever sees the fault (the operator's status, another thread) sees it right
+                if rec.cell is not None and self.book.state[rec.cell] == RESERVED:
+                    if self.phase in (Phase.PUSHING, Phase.OPENING):  # the cut end went into the medium
+                        self.book.finish(rec.cell, False, asdict(rec))
+                    else:
+                        self.book.release(rec.cell)
+            except OSError as e:
+                log.error("fault: the tray book could not be written (%s); it is written with its next change", e)
+            self.records.append(rec)
+            self.sink.cutting(now, asdict(rec))
+        self._cur, self._next, self._ranked = None, None, None
+        self.phase = Phase.NONE
+        self._state, self.fault = FAULT, cause
+        self.sink.state(now, FAULT, cause)
+        log.error("fault: %s", cause)
+
+    def _advance(self, now: float) -> None:
         self._belt_due(now)
         if now >= self._scan_at:
             self._scan_left(now)
@@ -532,7 +568,6 @@ class Cycle:
         self._cur = CuttingRecord(track=t.ident, cell=cell, t_start=now, target_xyz=nxt.xyz.tolist(),
                                   stem_length=nxt.stem_length, stem_length_sigma=float(t.stem_length_sigma),
                                   plan_s=[nxt.plan_s])
-        self._cur_cell = cell
         self._cur_lb_from = q_from
         self._go(nxt.traj, now)
         # While the arm goes for it: the turns into its cell, ranked from where the jaws will close.
@@ -581,9 +616,7 @@ class Cycle:
         found = self.transfer(q, rec.cell, rec.stem_length)
         self._ranked = None
         if found is None:
-            self._state = FAULT
-            self.sink.state(now, FAULT, f"no collision-free transfer to tray cell {rec.cell}")
-            log.error("fault: no collision-free transfer to tray cell %d", rec.cell)
+            self._fault(now, f"no collision-free transfer to tray cell {rec.cell}")
             return
         traj, ps, rec.inclination, rec.turn = found
         rec.plan_s.append(ps)
@@ -643,11 +676,11 @@ class Cycle:
 
     def _record(self, now: float) -> None:
         rec = self._cur
+        if rec.outcome == "planted":  # the book first: a write that fails leaves the cutting to _fault's record
+            self.book.finish(rec.cell, True, asdict(rec))
         self.records.append(rec)
         self.sink.cutting(now, asdict(rec))
-        if rec.outcome == "planted":
-            self.book.finish(rec.cell, True, asdict(rec))
-        self._cur, self._cur_cell = None, None
+        self._cur = None
 
 
 def _up_the_stem(p: tuple[float, float], p_axis: tuple[float, float], q: tuple[float, float],

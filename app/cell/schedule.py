@@ -32,7 +32,8 @@ log = logging.getLogger("cell")
 SAFE_STOP_S = 5.0  # the longest a controlled stop may take: a ramp from full speed is under a second
 
 
-def _at_rest(st: Status) -> bool:
+def at_rest(st: Status) -> bool:
+    """The controlled stop is over: a fault latched, the arm ramped to rest and held (or the drives disabled)."""
     return st.fault is not None and st.mode not in (Mode.MOVING, Mode.STOPPING)
 
 
@@ -100,7 +101,7 @@ class RealTime:
         held, the valves safe), waited for; the status it ended in. The loop stops by itself."""
         self.loop.request_stop(reason)
         try:
-            return self.loop.wait_for(_at_rest, SAFE_STOP_S)
+            return self.loop.wait_for(at_rest, SAFE_STOP_S)
         except (TimeoutError, ControlError) as e:
             log.error("controlled stop: %s (the drives' own watch takes over when the loop ends)", e)
             return self.loop.status
@@ -200,7 +201,7 @@ class Lockstep:
         for k in range(round(SAFE_STOP_S / self.period)):
             self._cycle(self.t)  # at least a few: the safe outputs must reach the I/O node
             self.t = round(self.t + self.period, 9)
-            if k >= 2 and _at_rest(self.loop.status):
+            if k >= 2 and at_rest(self.loop.status):
                 break
         return self.loop.status
 

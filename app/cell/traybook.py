@@ -91,9 +91,15 @@ class TrayBook:
         raise TrayFull(f"tray {self.tray_id} is full")
 
     def reserve(self) -> int:
+        """The next empty cell, reserved. A book that cannot be written keeps the cell empty (nothing happened
+        yet) and raises; finish and release keep what happened in memory, and their next write has it."""
         i = self.next_empty()
         self.state[i] = RESERVED
-        self.save()
+        try:
+            self.save()
+        except BaseException:
+            self.state[i] = EMPTY
+            raise
         return i
 
     def finish(self, cell: int, planted: bool, record: dict) -> None:

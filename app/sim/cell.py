@@ -21,7 +21,7 @@ from app import calibration
 from app.cell import report
 from app.cell.assembly import Calibration, Cell, Parts
 from app.cell.cycle import RUNNING
-from app.cell.schedule import Lockstep, RealTime
+from app.cell.schedule import SAFE_STOP_S, Lockstep, RealTime, at_rest
 from app.config import CellConfig
 from app.record.sink import Sink
 from app.sim.plant import SimConfig, TwinPlant, TwinProcess
@@ -152,6 +152,7 @@ class TwinRun:
         rep = report.figures(self.cycle.records, self.plant.results, self.cfg, t_end, self.plant.passed(t_end),
                              self.cycle.left, self.cycle.rejected)
         rep["belt_stops"] = self.cycle.belt_stops
+        rep["fault"] = self.cycle.fault  # the cause the run ended on, or None
         if self.world is not None:
             planted = {r["ident"] for r in self.plant.results}
             rep["grading"] = grading_figures(self.world.unfit, planted, self.world.fell, self.fates)
@@ -261,6 +262,8 @@ def _run(cfg: CellConfig, detector, sc: SimConfig, workdir: Path, progress: bool
         # Simulated time is bounded by sc.time_limit; wall time too, where the world runs slower than it.
         try:
             r.until(done, sc.time_limit / (1.0 if not threaded else 0.1))
+            if r.cycle.state == "fault":  # the run ends once the controlled stop has: the arm at rest, valves safe
+                r.until(lambda: at_rest(r.cell.loop.status), SAFE_STOP_S)
         except Exception as e:  # the cell's own code failed: the controlled stop first, then the error
             st = r.scheduler.safe_stop(f"the cell failed: {type(e).__name__}: {e}")
             log.error("the cell failed (%s); controlled stop: %s, valves %s", e, st.mode.value, st.valves)
