@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from app.errors import CellError
 from app.files import write_atomic
 
 CALIB_DIR = Path(__file__).resolve().parents[1] / "calib"
@@ -21,7 +22,7 @@ DEFAULT_CAMERA = CALIB_DIR / "camera.yaml"
 DEFAULT_HANDEYE = CALIB_DIR / "handeye.yaml"
 
 
-class CalibrationError(ValueError):
+class CalibrationError(CellError, ValueError):
     def __init__(self, path: Path | str, key: str, expected: str) -> None:
         self.path, self.key = str(path), key
         super().__init__(f"{path}: key '{key}': expected {expected}")

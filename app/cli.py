@@ -15,14 +15,12 @@ from collections.abc import Sequence
 import numpy as np
 
 from app import transforms
+from app.errors import PlanningError
 from app.files import OutputError, atomic, check_new_folder, check_writable, write_atomic
-from app.usage import DEFAULT_WEIGHTS, UsageError, load_config, open_detector
+from app.usage import DEFAULT_WEIGHTS, OneLineParser, UsageError, load_config, open_detector
 
 __all__ = ["DEFAULT_WEIGHTS", "UsageError", "build_parser", "main", "open_detector"]
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, no usage dump
-        raise UsageError(f"{self.prog}: {message}")
 
 
 def _finite(text: str) -> float:
@@ -135,7 +133,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     w = np.array([args.from_, *args.via, args.to])
     try:
         result = planner.plan(model, w, args.method)
-    except ValueError as e:
+    except PlanningError as e:
         raise UsageError(f"app plan: {e}") from None
     chk = planner.check(model, result.trajectory, w, rate=args.rate)
     if args.out:
@@ -322,10 +320,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="app", description="Carnation cuttings-sticking cell")
+    p = OneLineParser(prog="app", description="Carnation cuttings-sticking cell")
     p.add_argument("--config", help="cell configuration (TOML); default: the shipped app/cell.toml")
     p.add_argument("-v", "--verbose", action="store_true")
-    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=OneLineParser)
 
     s = sub.add_parser("ik", help="closed-form IK of one pose (m, rad; R = Rz·Ry·Rx)")
     for name, unit in (("x", "m"), ("y", "m"), ("z", "m"), ("rx", "rad"), ("ry", "rad"), ("rz", "rad")):
@@ -336,7 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_ik)
 
     s = sub.add_parser("kin", help="kinematics tools")
-    ks = s.add_subparsers(dest="kin_cmd", required=True, parser_class=_Parser)
+    ks = s.add_subparsers(dest="kin_cmd", required=True, parser_class=OneLineParser)
     u = ks.add_parser("urdf", help="write the arm's URDF")
     u.add_argument("-o", "--out")
     t = ks.add_parser("traverse", help="mutation rate of each IK branch over the layout's targets")
@@ -361,7 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_bench)
 
     s = sub.add_parser("sim", help="the digital twin's tools")
-    ss = s.add_subparsers(dest="sim_cmd", required=True, parser_class=_Parser)
+    ss = s.add_subparsers(dest="sim_cmd", required=True, parser_class=OneLineParser)
     d = ss.add_parser("dataset", help="render a YOLO-format data set of synthetic cuttings")
     d.add_argument("--out", required=True)
     d.add_argument("--n", type=int, required=True)
@@ -389,7 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
     service_commands.register(sub)  # serve, ctl, config
 
     s = sub.add_parser("record", help="recordings (MCAP)")
-    rs = s.add_subparsers(dest="record_cmd", required=True, parser_class=_Parser)
+    rs = s.add_subparsers(dest="record_cmd", required=True, parser_class=OneLineParser)
     i = rs.add_parser("info", help="topics, counts, time span, whether the file was closed cleanly")
     i.add_argument("file")
     i.add_argument("--json", action="store_true")

@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from app.errors import CellError
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - the Jetson's Python 3.10
@@ -21,7 +23,7 @@ else:  # pragma: no cover - the Jetson's Python 3.10
 DEFAULT_PATH = Path(__file__).with_name("cell.toml")
 
 
-class ConfigError(ValueError):
+class ConfigError(CellError, ValueError):
     """A configuration file that cannot be used; says which file, which key and what was expected."""
 
     def __init__(self, path: Path | str, key: str, expected: str, got: Any = None) -> None:

@@ -14,8 +14,10 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO
 
+from app.errors import CellError
 
-class OutputError(OSError):
+
+class OutputError(CellError, OSError):
     """An output that cannot be written where it was asked: says where and why in one line."""
 
 

@@ -1,18 +1,25 @@
-"""What every command shares: the one-line usage error, the configuration and the detector as a command
-loads them. Its own module, so the service's commands and the CLI that registers them need not import
-each other."""
+"""What every command shares: the one-line usage error and its parser, the configuration and the detector as a
+command loads them. Its own module, so the service's commands and the CLI that registers them need not import
+each other; calib's and models' CLIs use the same."""
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 from app import config
+from app.errors import UsageError
+
+__all__ = ["DEFAULT_WEIGHTS", "OneLineParser", "UsageError", "load_config", "open_detector"]
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "models" / "weights" / "detector.pt"
 
 
-class UsageError(Exception):
-    """Bad input from the command line: one line on stderr, exit code 2."""
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose errors are a UsageError (one line, no usage dump), for every CLI of the project."""
+
+    def error(self, message: str) -> None:
+        raise UsageError(f"{self.prog}: {message}")
 
 
 def load_config(path: str | None) -> config.CellConfig:

@@ -20,18 +20,10 @@ from app import calibration, config, layout
 from app.calibration import CalibrationError
 from app.files import OutputError, check_writable
 from app.perception.source import CameraError
+from app.usage import OneLineParser, UsageError
 from calib import check, handeye, intrinsics
 from calib.board import Board, BoardError, parse
 from calib.intrinsics import CalibrationFailed
-
-
-class UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:
-        raise UsageError(f"{self.prog}: {message}")
 
 
 def _board(spec: str) -> Board:
@@ -274,9 +266,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
 # ---- parser --------------------------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="calib", description="Calibration of the cell's camera, hand–eye, belt and tray")
+    p = OneLineParser(prog="calib", description="Calibration of the cell's camera, hand–eye, belt and tray")
     p.add_argument("--config", help="cell configuration (TOML); default: the shipped app/cell.toml")
-    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=OneLineParser)
     cam_default, he_default = str(calibration.DEFAULT_CAMERA), str(calibration.DEFAULT_HANDEYE)
 
     s = sub.add_parser("intrinsics", help="camera intrinsics from views of a board")

@@ -18,8 +18,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from app.errors import CellError
 
-class BoardError(ValueError):
+
+class BoardError(CellError, ValueError):
     """A board spec that cannot be used; the message says what was expected."""
 
 

@@ -15,22 +15,14 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from app.usage import OneLineParser, UsageError
 from models import processing, runtime, weights
 from models.yolov5_import import import_checkpoint
 
 
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, no usage dump
-        raise _UsageError(f"{self.prog}: {message}")
-
-
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="models", description="YOLOv5 detector: checkpoint import and ONNX export")
-    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    p = OneLineParser(prog="models", description="YOLOv5 detector: checkpoint import and ONNX export")
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=OneLineParser)
     s = sub.add_parser("import", help="a yolov5 train.py checkpoint (.pt) → our weights file")
     s.add_argument("src")
     s.add_argument("out")
@@ -78,7 +70,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             runtime.export_onnx(model, meta, args.onnx, args.opset)
             print(f"{args.onnx}: opset {args.opset}, input 1×3×{meta.input_hw[0]}×{meta.input_hw[1]}")
         return 0
-    except (_UsageError, ValueError) as e:  # CheckpointError and WeightsError are ValueErrors
+    except (UsageError, ValueError) as e:  # CheckpointError and WeightsError are ValueErrors
         print(str(e).splitlines()[0], file=sys.stderr)
         return 2
     except OSError as e:

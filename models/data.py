@@ -23,12 +23,13 @@ import cv2
 import numpy as np
 import yaml
 
+from app.errors import CellError
 from models.processing import DEFAULT_INPUT_HW, letterbox
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 
 
-class DatasetError(ValueError):
+class DatasetError(CellError, ValueError):
     """A data set that cannot be used; the message names the file."""
 
 

@@ -21,12 +21,13 @@ from typing import Any
 
 import torch
 
+from app.errors import CellError
 from models.yolo import DetectionModel
 
 FORMAT = "cuttage-detector-weights/1"
 
 
-class WeightsError(ValueError):
+class WeightsError(CellError, ValueError):
     """A weights file that cannot be used; the message names the file and why."""
 
 

@@ -24,11 +24,12 @@ from typing import Any, ClassVar
 
 import torch
 
+from app.errors import CellError
 from models.yolo import DetectionModel
 from models.yolov5s import CLASS_NAMES
 
 
-class CheckpointError(ValueError):
+class CheckpointError(CellError, ValueError):
     """A checkpoint that is refused or cannot be used; the message names the file and the reason."""
 
 

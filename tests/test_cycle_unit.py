@@ -182,7 +182,7 @@ def test_a_cutting_whose_length_is_uncertain_waits_and_the_cell_takes_the_next(r
 
 def test_a_cutting_refused_by_the_planner_is_counted_under_its_kind_not_its_message(rig):
     # The report counts refused cuttings by reason: one name per kind of failure, whatever the numbers in it.
-    from app.planning.errors import OutOfLimits
+    from app.errors import OutOfLimits
 
     cycle, fake, tracks, book = rig
 
@@ -257,7 +257,7 @@ def test_no_collision_free_transfer_stops_the_cell_records_the_cutting_and_gives
 
 
 def test_no_clear_way_home_is_a_fault_through_the_same_stop(rig):
-    from app.planning.errors import Collision
+    from app.errors import Collision
 
     cycle, fake, tracks, book = rig
     plan_to = cycle.motion.plan_to
@@ -275,7 +275,7 @@ def test_no_clear_way_home_is_a_fault_through_the_same_stop(rig):
 
 
 def test_a_planning_error_mid_cycle_is_a_fault_not_a_crash(rig):
-    from app.planning.errors import NoPath
+    from app.errors import NoPath
 
     cycle, fake, tracks, book = rig
     transfer = cycle.transfer

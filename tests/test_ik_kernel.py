@@ -278,7 +278,7 @@ def test_no_reference_leaks(kernel, arm):
             kernel(arm, pose, "tool", ref)
             kernel(arm, pose.tolist(), "flange", None)
             for bad in [(nan_pose, "tool", None), (far, "tool", None), (pose, "base", None), (pose, "tool", [0.0])]:
-                with pytest.raises(ValueError):
+                with pytest.raises((ValueError, ik.Unreachable)):  # bad input, or a pose out of reach
                     kernel(arm, *bad)
 
     calls(1)  # the kernel keeps a reference to the last model

@@ -8,6 +8,7 @@ import pytest
 from app import layout
 from app.cell.cycle import Cycle, CycleConfig
 from app.cli import main
+from app.errors import OutOfLimits
 from app.kinematics import ik
 from app.kinematics.fk import fk
 from app.planning import moves, planner, poly353, pso, topp
@@ -121,15 +122,15 @@ def test_learning_factor_schedules():
 
 
 @pytest.mark.parametrize(
-    ("mutate", "message"),
+    ("mutate", "error", "message"),
     [
-        (lambda w: w[:3], "expected 4 points"),
-        (lambda w: np.where(np.arange(6) == 2, np.nan, w), "finite"),
-        (lambda w: w + np.array([0, 3.0, 0, 0, 0, 0]), "outside"),
+        (lambda w: w[:3], ValueError, "expected 4 points"),  # bad input
+        (lambda w: np.where(np.arange(6) == 2, np.nan, w), ValueError, "finite"),
+        (lambda w: w + np.array([0, 3.0, 0, 0, 0, 0]), OutOfLimits, "outside"),  # a motion the arm may not make
     ],
 )
-def test_bad_waypoints_are_refused(arm, move, mutate, message):
-    with pytest.raises(ValueError, match=message):
+def test_bad_waypoints_are_refused(arm, move, mutate, error, message):
+    with pytest.raises(error, match=message):
         planner.plan(arm, mutate(move.copy()), "conventional")
 
 

@@ -106,7 +106,7 @@ class Perception(threading.Thread):
 def _perception() -> tuple[str, Callable[[np.ndarray], object]]:
     try:
         return "detector", _detector()
-    except Exception as e:  # another engineer's module, mid-change: fall back to the same load
+    except (ImportError, OSError, ValueError) as e:  # no detector to load here: a torch load of its size instead
         print(f"app bench stream: detector unavailable ({e!r}); using a torch load of its size", file=sys.stderr)
         return "torch-load", _torch_load()
 

@@ -30,6 +30,7 @@ from app.config import CellConfig
 from app.control.clock import Clock
 from app.control.settings import ControlSettings
 from app.control.valves import GpioValves
+from app.errors import CellError
 from app.kinematics.model import ArmModel
 from app.perception import pipeline
 from app.perception.pipeline import Perceived, Pipeline
@@ -40,7 +41,7 @@ from app.record.sink import NullSink, Sink, record_control
 log = logging.getLogger("cell")
 
 
-class StartError(RuntimeError):
+class StartError(CellError, RuntimeError):
     """A part of the cell could not be started; the message names it and what to check."""
 
 

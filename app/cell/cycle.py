@@ -34,6 +34,7 @@ from app.cell.targets import Choice, Targets
 from app.cell.transfer import Ranked, Transfers
 from app.cell.traybook import RESERVED, TrayBook, TrayFull
 from app.config import CellConfig, ConfigError
+from app.errors import PlanningError
 from app.kinematics.fk import fk
 from app.kinematics.model import ArmModel
 from app.names import Named
@@ -41,7 +42,6 @@ from app.perception.belt import BeltTimeline
 from app.perception.tracker import TrackState
 from app.planning import planner
 from app.planning.collision import CellGeometry
-from app.planning.errors import PlanningError
 from app.planning.planner import CellPlanner
 from app.planning.trajectory import JointTrajectory
 from app.record.sink import NullSink, Sink

@@ -15,11 +15,11 @@ from app import layout
 from app.cell.grading import Grader, GradingConfig
 from app.cell.motion import Motion
 from app.config import CellConfig
+from app.errors import NoPath, OutOfLimits, PlanningError, Refused, Unreachable
 from app.kinematics.fk import fk
 from app.perception.belt import BeltTimeline
 from app.perception.tracker import TrackState
 from app.planning.collision import Collision
-from app.planning.errors import NoPath, OutOfLimits, PlanningError, Refused, Unreachable
 from app.planning.trajectory import JointTrajectory
 
 log = logging.getLogger("cell")

@@ -13,10 +13,10 @@ from app import layout
 from app.cell.motion import Motion
 from app.cell.targets import CLEARANCES
 from app.config import CellConfig
+from app.errors import PlanningError
 from app.kinematics.fk import fk
 from app.planning import topp
 from app.planning.collision import Collision
-from app.planning.errors import PlanningError
 from app.planning.trajectory import JointTrajectory
 
 log = logging.getLogger("cell")

@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from app.errors import CellError
 from app.files import write_atomic
 
 EMPTY, RESERVED, PLANTED, FAILED, UNKNOWN = "empty", "reserved", "planted", "failed", "unknown"
@@ -21,11 +22,11 @@ EMPTY, RESERVED, PLANTED, FAILED, UNKNOWN = "empty", "reserved", "planted", "fai
 STATES = frozenset({EMPTY, RESERVED, PLANTED, FAILED, UNKNOWN})
 
 
-class TrayFull(RuntimeError):
+class TrayFull(CellError, RuntimeError):
     """No empty cell is left: the cell waits for tray-replaced."""
 
 
-class TrayBookError(ValueError):
+class TrayBookError(CellError, ValueError):
     """A tray book that cannot be used as it is (unreadable, or corrupt: not full); says what to do."""
 
 

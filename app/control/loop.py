@@ -35,6 +35,7 @@ from app.control.master import NMT_NAMES, NMT_OPERATIONAL, Master
 from app.control.settings import ControlSettings
 from app.control.supervisor import DRIVE_STOPS, Fault, FaultKind, SetpointGuard, StopRamp
 from app.control.valves import ValveInputs, ValveOutputs, Valves
+from app.errors import CellError
 from app.planning.trajectory import JointTrajectory
 
 log = logging.getLogger(__name__)
@@ -60,7 +61,7 @@ class Mode(enum.Enum):
 FOLLOWING = (Mode.HOLDING, Mode.MOVING, Mode.STOPPING)  # modes in which every drive must be enabled
 
 
-class ControlError(RuntimeError):
+class ControlError(CellError, RuntimeError):
     """A request the loop cannot take in its present mode (e.g. a motion while faulted)."""
 
 

@@ -26,6 +26,7 @@ from canopen.emcy import EMCY_STRUCT, EmcyError
 from app.control import cia402
 from app.control.clock import Clock
 from app.control.settings import INT32, BusSettings, ControlSettings
+from app.errors import CellError
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +50,7 @@ def open_bus(settings: BusSettings) -> can.BusABC:
     return can.Bus(interface=settings.interface, channel=settings.channel, bitrate=settings.bitrate)
 
 
-class BootError(RuntimeError):
+class BootError(CellError, RuntimeError):
     """A node missing, of the wrong profile, or refusing its configuration; says which and why."""
 
 

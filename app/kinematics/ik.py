@@ -31,8 +31,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from app.errors import OutOfLimits, Unreachable  # the planning family (app.errors), re-exported: ik.Unreachable
 from app.kinematics.model import ArmModel
-from app.planning.errors import OutOfLimits, Unreachable  # the planning family, re-exported: ik.Unreachable
 
 
 def _load_kernel():

@@ -24,6 +24,7 @@ from typing import Any
 
 from aiohttp import WSMsgType, web
 
+from app.errors import CellError
 from app.panel.auth import Sessions, check_password
 from app.panel.camera import CameraView
 from app.panel.settings import PanelSettings
@@ -43,7 +44,7 @@ PANEL_COMMANDS = tuple(c for c in COMMANDS if c != "status")
 LISTEN_FDS_START = 3  # sd_listen_fds(3)
 
 
-class PanelError(RuntimeError):
+class PanelError(CellError, RuntimeError):
     """The panel could not start (its address taken, say); the message says what to change."""
 
 

@@ -110,10 +110,14 @@ class PerceptionThread:
                 except queue.Full:  # the cell thread is behind: the oldest is the least useful
                     self.results.get_nowait()
                     self.results.put_nowait(got)
-        except Exception as e:
+        except CameraError as e:  # the camera's own failure: its message says what to do
             if not self._stop.is_set():
                 self.error = f"perception: {e}"
                 log.error("%s", self.error)
+        except Exception as e:  # anything else is a bug: the cell stops on it, the journal has its traceback
+            if not self._stop.is_set():
+                self.error = f"perception: {type(e).__name__}: {e}"
+                log.exception("%s", self.error)
 
     def take(self) -> list[Perceived]:
         """Everything that came since the last call, oldest first."""

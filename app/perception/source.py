@@ -11,10 +11,11 @@ from __future__ import annotations
 from typing import Protocol
 
 from app.calibration import CameraInfo
+from app.errors import CellError
 from app.perception.frame import Frame
 
 
-class CameraError(RuntimeError):
+class CameraError(CellError, RuntimeError):
     """The camera is missing, misconfigured or stopped delivering; the message says which and what to check."""
 
 

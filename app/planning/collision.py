@@ -21,9 +21,9 @@ import numpy as np
 
 from app import layout
 from app.config import CellConfig
+from app.errors import Collision  # the planning family's, re-exported: collision.Collision
 from app.kinematics import urdf
 from app.kinematics.model import ArmModel
-from app.planning.errors import Collision  # the planning family's, re-exported: collision.Collision
 from app.planning.trajectory import JointTrajectory
 
 

@@ -9,11 +9,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.errors import Collision, NoPath, PlanningError
 from app.kinematics.fk import tool_velocity_batch
 from app.kinematics.model import ArmModel
 from app.names import Named
 from app.planning import poly353, pso, ruckig_backend, topp
-from app.planning.errors import Collision, NoPath, PlanningError
 from app.planning.poly353 import Limits
 from app.planning.trajectory import JointTrajectory
 

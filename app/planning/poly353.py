@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
+from app.errors import NoPath, OutOfLimits
 from app.kinematics.fk import tool_velocity_batch
 from app.kinematics.model import ArmModel
-from app.planning.errors import NoPath, OutOfLimits
 from app.planning.trajectory import JointTrajectory, PolySegment
 
 TCP_SAMPLES = 12  # per segment, for the TCP speed inside the optimisers; the final check is at 1 kHz

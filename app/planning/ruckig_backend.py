@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 from ruckig import InputParameter, Result, Ruckig, Trajectory
 
+from app.errors import NoPath
 from app.kinematics.fk import tool_velocity_batch
 from app.kinematics.model import ArmModel
 from app.planning import poly353
-from app.planning.errors import NoPath
 from app.planning.poly353 import Limits
 from app.planning.trajectory import JointTrajectory
 

@@ -40,6 +40,7 @@ import numpy as np
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
 from app.calibration import CameraInfo
+from app.errors import CellError
 from app.record import topics
 from app.record.reader import Recording, RecordingError, counted
 
@@ -55,7 +56,7 @@ VAL_EVERY = 5  # every 5th frame kept goes to val (8 : 2 as the synthetic set)
 LABELS = ("detector", "truth")
 
 
-class ExportError(ValueError):
+class ExportError(CellError, ValueError):
     """Bad input to an export or an import of labels: one line that says what and what to do."""
 
 

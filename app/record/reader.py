@@ -20,11 +20,13 @@ from mcap.exceptions import EndOfFile
 from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
+from app.errors import CellError
+
 MAGIC = b"\x89MCAP0\r\n"
 T = TypeVar("T", bound=ProtoMessage)
 
 
-class RecordingError(Exception):
+class RecordingError(CellError):
     """A recording that cannot be used (or written): one line that says which file and why."""
 
 

@@ -71,6 +71,7 @@ def _builds(cfg: config.CellConfig, control: ControlSettings, T_base_camera) -> 
 
     from app import layout
     from app.cell.assembly import make_cycle
+    from app.errors import CellError, PlanningError
     from app.kinematics import ik
     from app.kinematics.model import ArmModel
     from app.perception import pipeline
@@ -89,7 +90,7 @@ def _builds(cfg: config.CellConfig, control: ControlSettings, T_base_camera) -> 
             cycle = make_cycle(cfg, model, None, pipeline.tracker(cfg), None, T_base_camera, period=control.period)
     except config.ConfigError:
         raise
-    except Exception as e:  # noqa: BLE001 - whatever the start would fail with, said here in one line
+    except (CellError, ValueError, ArithmeticError, np.linalg.LinAlgError) as e:  # what the start would fail with
         why = str(e).splitlines()[0] if str(e) else ""
         raise config.ConfigError(cfg.path, "<cell>", f"a cell that can be built (it fails with "
                                  f"{type(e).__name__}: {why})") from None
@@ -101,7 +102,7 @@ def _builds(cfg: config.CellConfig, control: ControlSettings, T_base_camera) -> 
             pose = layout.grasp_pose(0.0, np.array([x, y, cfg.belt.height]))
             try:
                 ok = any(sol.within_limits for sol in ik.solve(model, pose))
-            except Exception:  # noqa: BLE001 - Unreachable and any other refusal: out of reach
+            except PlanningError:  # Unreachable: out of reach (a bug is no answer: it is raised)
                 ok = False
             if not ok:
                 out.append(f"({x:g}, {y:g})")

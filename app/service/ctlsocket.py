@@ -19,13 +19,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from app.errors import CellError
+
 log = logging.getLogger("service")
 
 COMMANDS = ("status", "start", "pause", "resume", "stop", "reset", "tray-replaced")
 MAX_LINE = 4096
 
 
-class CtlError(RuntimeError):
+class CtlError(CellError, RuntimeError):
     """The service cannot be reached or answered badly; the message says why and what to do."""
 
 

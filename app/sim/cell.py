@@ -23,6 +23,7 @@ from app.cell.assembly import Calibration, Cell, Parts
 from app.cell.cycle import RUNNING
 from app.cell.schedule import SAFE_STOP_S, Lockstep, RealTime, at_rest
 from app.config import CellConfig
+from app.errors import CellError
 from app.record.sink import Sink
 from app.sim.plant import SimConfig, TwinPlant, TwinProcess
 
@@ -43,7 +44,7 @@ def shipped_calibration() -> Calibration:
 SIM_MARK = ".cuttage-sim"  # in a work folder the twin made: its tray book is the twin's to replace
 
 
-class WorkdirTaken(ValueError):
+class WorkdirTaken(CellError, ValueError):
     """A work folder holding a tray book the twin did not make (a line's data folder, say)."""
 
 
