@@ -1,3 +1,5 @@
+import os
+
 import numpy as np
 import pytest
 
@@ -13,6 +15,23 @@ def cfg() -> config.CellConfig:
 @pytest.fixture(scope="session")
 def arm(cfg) -> ArmModel:
     return ArmModel.from_config(cfg)
+
+
+def need_core() -> None:
+    """The real-time core must be built and current: a failure under CI=true, elsewhere a skip (as the kernels)."""
+    from app.control import rtcore
+
+    why = rtcore.why_not()
+    if why is None:
+        return
+    if os.environ.get("CI") == "true":
+        pytest.fail(f"CI=true: the real-time core must run: {why}")
+    pytest.skip(f"no real-time core: {why}")
+
+
+@pytest.fixture
+def core_built() -> None:
+    need_core()
 
 
 @pytest.fixture

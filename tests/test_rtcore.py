@@ -22,7 +22,7 @@ from app.planning import moves, planner
 from app.sim import faults
 from app.sim.drives import DrivesProcess, control_on_sim
 
-pytestmark = pytest.mark.skipif(rtcore.why_not() is not None, reason=f"no real-time core: {rtcore.why_not()}")
+pytestmark = pytest.mark.usefixtures("core_built")
 
 
 @pytest.fixture(scope="module")
@@ -183,3 +183,72 @@ def test_without_the_core_the_python_loop_runs_and_says_so(settings, cfg, monkey
         rig.close()
     with pytest.raises(ControlError, match="rt_core"):
         control_on_sim(dataclasses.replace(settings, rt_core="c"), cfg.arm.home, lockstep=True)
+
+
+class _From:
+    """A trajectory from t0 of another: what plays after a second play() that continues the first exactly."""
+
+    def __init__(self, traj, t0: float) -> None:
+        self.traj, self.t0, self.duration = traj, t0, traj.duration - t0
+
+    def sample(self, t: float):
+        return self.traj.sample(t + self.t0)
+
+    def sample_many(self, t):
+        return self.traj.sample_many(np.asarray(t) + self.t0)
+
+
+def test_a_second_play_takes_over_at_the_next_cycle_on_both_streams_alike(settings, cfg):
+    """Two plays before a cycle: the later wins. A play while one runs: it takes over at the next cycle. The drives
+    receive the same targets from either stream, and no fault."""
+    demands = {}
+    for kind in ("c", "python"):
+        rig = control_on_sim(dataclasses.replace(settings, rt_core=kind), cfg.arm.home, lockstep=True)
+        try:
+            rig.loop.enable()
+            rig.wait_for(lambda st: st.mode is Mode.HOLDING, 1.0)
+            q0 = rig.loop.status.q_command
+            since = rig.clock.now_ns()
+            slow = faults.cruise_move(q0, 0.05 * settings.limits.velocity, 0.5 * settings.limits.acceleration, 1.0)
+            fast = faults.cruise_move(q0, -0.1 * settings.limits.velocity, 0.5 * settings.limits.acceleration, 1.0)
+            rig.loop.play(slow)
+            rig.loop.play(fast)  # handed in before any cycle took the first: this one plays
+            rig.step(50)
+            rig.loop.play(_From(fast, 50 * settings.period))  # while it runs: the same motion, taken over
+            st = rig.wait_for(lambda st: st.mode is Mode.HOLDING, fast.duration + 1.0)
+            assert st.fault is None
+            demands[kind] = np.array([d.log.since(since)[2] for d in rig.sim.drives])
+        finally:
+            rig.close()
+    assert demands["c"].shape == demands["python"].shape
+    assert np.abs(demands["c"] - demands["python"]).max() <= 1  # counts
+    j1 = demands["c"][0]
+    assert j1[-1] < j1[0]  # the later play's motion (joints backwards), not the first's
+
+
+def test_every_fault_kind_stops_alike_on_both_streams(settings, cfg):
+    """The twin's fault catalogue run through both streams: the same cause, the same number of periods to stop,
+    the same ramp within the limits, the same valves."""
+    out = {}
+    for kind in ("c", "python"):
+        rig = control_on_sim(dataclasses.replace(settings, rt_core=kind), cfg.arm.home, lockstep=True)
+        try:
+            rig.loop.enable()
+            rig.wait_for(lambda st: st.mode is Mode.HOLDING, 1.0)
+            out[kind] = {k: faults.run_kind(rig, k, sign=1.0 if i % 2 == 0 else -1.0)
+                         for i, k in enumerate(faults.KINDS)}
+        finally:
+            rig.close()
+    for k in faults.KINDS:
+        c, py = out["c"][k], out["python"][k]
+        assert c["stopped"] and py["stopped"], (k, c, py)
+        assert c["cause"].split(":")[0] == py["cause"].split(":")[0], (k, c["cause"], py["cause"])
+        assert c["valves_safe"] and py["valves_safe"] and c["reset_ok"] and py["reset_ok"], k
+        # The stall is injected where each stream has it (the core's own hook; the Python loop's bus): a period
+        # apart at most. Every other kind stops on the same period with the same ramp.
+        apart = 1 if k == "missed_deadlines" else 0
+        assert abs(c["periods_to_stop"] - py["periods_to_stop"]) <= apart, (k, c, py)
+        assert max(c["max_step_ratio"], py["max_step_ratio"]) <= 1 + 1e-3
+        assert max(c["max_accel_ratio"], py["max_accel_ratio"]) <= 1 + 1e-3
+        if not apart:
+            assert c["max_step_ratio"] == pytest.approx(py["max_step_ratio"], abs=1e-3), k

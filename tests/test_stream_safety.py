@@ -197,7 +197,7 @@ def remote(settings, cfg):
     drives.close()
 
 
-@pytest.mark.skipif(rtcore.why_not() is not None, reason=f"no real-time core: {rtcore.why_not()}")
+@pytest.mark.usefixtures("core_built")
 def test_the_core_stops_the_arm_when_the_whole_python_side_stalls(remote):
     s, drives, loop, clock = remote
     caller = threading.Event()
@@ -219,7 +219,8 @@ def test_the_core_stops_the_arm_when_the_whole_python_side_stalls(remote):
         ctypes.PyDLL(None).usleep(ctypes.c_uint(round(3 * s.host_timeout * 1e6)))
         st = loop.status
         assert st.fault is not None and st.fault.kind is FaultKind.HOST_TIMEOUT, st.fault
-        assert t0 + s.host_timeout * 1e9 < st.fault.time_ns < t0 + (s.host_timeout + 0.25) * 1e9
+        # From the cell's last call, a few ms before the stall began, to within the stall.
+        assert t0 + (s.host_timeout - 0.05) * 1e9 < st.fault.time_ns < t0 + (s.host_timeout + 0.25) * 1e9
         assert st.mode is Mode.FAULTED  # the ramp played out while Python was stalled
     finally:
         caller.set()
@@ -238,9 +239,9 @@ class NoDetector:
 
 
 @pytest.mark.parametrize("kind", STREAMS)
-def test_a_cell_thread_that_never_returns_stops_the_arm(kind, tmp_path):
-    if kind == "c" and rtcore.why_not() is not None:
-        pytest.skip(f"no real-time core: {rtcore.why_not()}")
+def test_a_cell_thread_that_never_returns_stops_the_arm(kind, tmp_path, request):
+    if kind == "c":
+        request.getfixturevalue("core_built")
     cfg = _twin_cfg(kind)
     plant = TwinPlant(cfg, SimConfig(unfit=0.0), threaded=True)
     cell = Cell(cfg, twin_parts(plant), NoDetector(), shipped_calibration(), tmp_path)
@@ -358,7 +359,7 @@ def test_a_transmit_queue_that_stays_full_is_a_fault_naming_the_deadline(setting
         rig.close()
 
 
-@pytest.mark.skipif(rtcore.why_not() is not None, reason=f"no real-time core: {rtcore.why_not()}")
+@pytest.mark.usefixtures("core_built")
 def test_pass_through_frames_go_after_the_cycles_own_and_a_few_a_cycle(settings, cfg):
     rig = _rig(settings, cfg, "c")
     try:
@@ -408,7 +409,7 @@ def test_a_drive_slow_to_come_back_after_a_reset_does_not_fail_it(settings, cfg,
 
 # ---- what the core takes ------------------------------------------------------------------------------------
 
-core_only = pytest.mark.skipif(rtcore.why_not() is not None, reason=f"no real-time core: {rtcore.why_not()}")
+core_only = pytest.mark.usefixtures("core_built")
 
 
 @core_only

@@ -6,7 +6,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from app.control.loop import ControlLoop, Mode
+from app.control.loop import Mode
+from app.control.stream import SetpointStream
 from app.control.valves import ValveOutputs
 from app.planning.trajectory import JointTrajectory
 
@@ -16,7 +17,7 @@ VALVE_FIELDS = {"gripper": "gripper_closed", "push": "cylinder_extended", "belt"
 class LoopArm:
     """Commands go through the loop's queue and take effect at its next cycle; state is read from its Status."""
 
-    def __init__(self, loop: ControlLoop) -> None:
+    def __init__(self, loop: SetpointStream) -> None:
         self.loop = loop
         self._outputs = ValveOutputs()
         self._played_at: int | None = None  # the loop's cycle when a play() was queued, until it shows

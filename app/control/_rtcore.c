@@ -80,10 +80,20 @@
 enum { ST_NOT_READY, ST_SWITCH_ON_DISABLED, ST_READY, ST_SWITCHED_ON, ST_OPERATION_ENABLED, ST_QUICK_STOP_ACTIVE,
        ST_FAULT_REACTION, ST_FAULT };
 
-/* The order of app.control.loop.Mode and app.control.supervisor.FaultKind (rtcore.py maps them). */
-enum { M_DISABLED, M_ENABLING, M_HOLDING, M_MOVING, M_STOPPING, M_FAULTED, M_DISABLING };
+/* Modes and fault kinds, named as app.control.loop.Mode and app.control.supervisor.FaultKind (rtcore.py reads
+ * the names, rt_mode_name and rt_fault_name, not the numbers). */
+enum { M_DISABLED, M_ENABLING, M_HOLDING, M_MOVING, M_STOPPING, M_FAULTED, M_DISABLING, M_COUNT };
 enum { F_NONE, F_STOP_REQUEST, F_ESTOP, F_DRIVE_FAULT, F_EMCY, F_HEARTBEAT, F_FEEDBACK_LOST, F_FOLLOWING_ERROR,
-       F_MISSED_DEADLINES, F_BUS_OFF, F_INVALID_SETPOINT, F_ENABLE_TIMEOUT, F_HOST_TIMEOUT };
+       F_MISSED_DEADLINES, F_BUS_OFF, F_INVALID_SETPOINT, F_ENABLE_TIMEOUT, F_HOST_TIMEOUT, F_COUNT };
+static const char *MODE_NAMES[M_COUNT] = {"disabled", "enabling", "holding", "moving", "stopping", "faulted",
+                                          "disabling"};
+static const char *FAULT_NAMES[F_COUNT] = {"", "stop_request", "estop", "drive_fault", "emcy", "heartbeat",
+                                           "feedback_lost", "following_error", "missed_deadlines", "bus_off",
+                                           "invalid_setpoint", "enable_timeout", "host_timeout"};
+/* rt_play's answers */
+enum { PLAY_TAKEN, PLAY_REFUSED, PLAY_TOO_LONG, PLAY_COUNT };
+static const char *PLAY_NAMES[PLAY_COUNT] = {"taken", "refused: the mode takes no motion",
+                                             "refused: longer than the core takes"};
 #define DRIVE_STOP(k) ((k) == F_MISSED_DEADLINES || (k) == F_BUS_OFF)
 
 struct frame { uint32_t id; uint8_t dlc; uint8_t pad[3]; uint8_t data[8]; }; /* Linux struct can_frame */
@@ -108,15 +118,15 @@ typedef struct {
     int64_t host_timeout_ns;   /* the longest the host may go without calling in, once it has */
 } rt_config;
 
+/* What Python reads of the core, every field of it read. */
 typedef struct {
-    int32_t mode, fault_kind, also, running, rt_granted, died;
-    int64_t fault_cycle, fault_time_ns, cycle, missed, count, syncs, send_errors, tx_busy;
+    int32_t mode, fault_kind, also, died; /* also: every kind latched since the first (bit per kind) */
+    int64_t fault_cycle, fault_time_ns, cycle, missed, count, tx_busy;
     double q_command[MAXJ], q_actual[MAXJ];
     int32_t statusword[MAXJ], feedback_age[MAXJ];
-    int32_t outputs, inputs, inputs_age, nmt_state[MAXNODES];
-    double bits;
+    int32_t outputs, inputs, inputs_age;
     int32_t mem_locked;        /* mlockall: 1 locked, 0 not asked yet, -errno refused */
-    int32_t closing;           /* a disable was asked: it is carried out whatever latches meanwhile */
+    double bits;
     char fault_msg[256];
 } rt_status;
 
@@ -133,12 +143,14 @@ typedef struct {
     int seeded;                /* rt_seed has run: frames from here on are the cycle's (boot's are not faults) */
     int closed;                /* the descriptor let go: nothing touches it again */
     int injectable;            /* the descriptor is no CAN_RAW socket: the twin's fault injection may run */
+    int closing;               /* a disable was asked: it is carried out whatever latches meanwhile */
     int stamped;               /* the descriptor gives each frame its arrival time (SO_TIMESTAMPNS) */
     rt_status st;
     /* loop state */
     int n_nodes;
     int32_t node_ids[MAXNODES];
     int64_t heartbeat_ns[MAXNODES];
+    int32_t nmt_state[MAXNODES];
     int64_t nmt_grace_until;   /* after a reset's NMT start: a heartbeat sent before it may still say pre-op,
                                 * and a drive coming back to operational may not have sent its TPDO yet */
     int64_t disable_at;        /* closing after a fault the drives stop by themselves: disable from this cycle */
@@ -253,7 +265,6 @@ static int send_frame(core *c, uint32_t id, int dlc, const uint8_t *data) {
         } else if (!c->bus_error) {
             c->bus_error = 2;
         }
-        c->st.send_errors++;
         return 0;
     }
 }
@@ -317,7 +328,7 @@ static void on_frame(core *c, const struct frame *f, int64_t now) {
         } else if (fn == 0x700) {
             int i = node_index(c, node);
             if (i >= 0 && f->dlc >= 1) {
-                c->st.nmt_state[i] = f->data[0] & 0x7F;
+                c->nmt_state[i] = f->data[0] & 0x7F;
                 c->heartbeat_ns[i] = now;
             }
             /* and on to the pass-through queue: the boot waits for these */
@@ -380,9 +391,8 @@ static void flush_tx(core *c) {
         if (put(c, f) != (ssize_t)sizeof *f) {
             if (queue_full(errno)) {
                 c->st.tx_busy++;
-            } else {
-                c->st.send_errors++;
-                if (!c->bus_error) c->bus_error = 2;
+            } else if (!c->bus_error) {
+                c->bus_error = 2;
             }
             return; /* kept for the next cycle */
         }
@@ -465,7 +475,7 @@ static void latch(core *c, int kind, int64_t now, const char *fmt, ...) {
     c->st.fault_cycle = c->st.cycle;
     c->st.fault_time_ns = now;
     c->requested_outputs &= ~c->cfg.safe_clear;
-    if (m == M_DISABLING || (m == M_DISABLED && c->st.closing)) {
+    if (m == M_DISABLING || (m == M_DISABLED && c->closing)) {
         /* letting go already: the disable goes on */
     } else if (m == M_STOPPING && !DRIVE_STOP(kind)) {
         if (c->after_ramp != M_DISABLING) c->after_ramp = M_FAULTED;
@@ -495,8 +505,8 @@ static void check(core *c, int64_t now, const int *states, const double *q_actua
         int64_t age = now - c->heartbeat_ns[i];
         if (age > s->heartbeat_timeout_ns)
             latch(c, F_HEARTBEAT, now, "node %d: no heartbeat for %.0f ms", c->node_ids[i], age / 1e6);
-        else if (c->st.nmt_state[i] != 5 && now > c->nmt_grace_until) {
-            int ns = c->st.nmt_state[i];
+        else if (c->nmt_state[i] != 5 && now > c->nmt_grace_until) {
+            int ns = c->nmt_state[i];
             const char *name = ns == 0 ? "boot-up" : ns == 4 ? "stopped" : ns == 127 ? "pre-operational" : NULL;
             if (name) latch(c, F_HEARTBEAT, now, "node %d: NMT %s", c->node_ids[i], name);
             else latch(c, F_HEARTBEAT, now, "node %d: NMT %d", c->node_ids[i], ns);
@@ -533,7 +543,7 @@ static void check(core *c, int64_t now, const int *states, const double *q_actua
             }
         }
     }
-    if (s->host_timeout_ns > 0 && !c->st.closing) {
+    if (s->host_timeout_ns > 0 && !c->closing) {
         if (c->host_calls != c->host_seen_calls) {
             c->host_seen_calls = c->host_calls;
             c->host_seen_ns = now;
@@ -629,7 +639,7 @@ static void setpoints(core *c, int64_t now, const int *states, const double *q_a
         }
         return;
     }
-    if (c->st.mode == M_FAULTED && c->st.closing && c->st.cycle >= c->disable_at) c->st.mode = M_DISABLING;
+    if (c->st.mode == M_FAULTED && c->closing && c->st.cycle >= c->disable_at) c->st.mode = M_DISABLING;
     if (c->st.mode == M_DISABLING) {
         /* Disabled: every drive reports, and none is energised (Operation Enabled, Quick Stop Active, Fault
          * Reaction Active). One that does not report cannot confirm: the disable goes on being sent (a bus back
@@ -695,7 +705,6 @@ static void run_cycle(core *c, int64_t now) {
     if (s->send_sync) {
         send_frame(c, 0x080, 0, NULL);
         c->sync_sent_ns = mono_ns();
-        c->st.syncs++;
     } else {
         c->st.bits += frame_bits(0);
     }
@@ -796,12 +805,18 @@ static void *thread_main(void *arg) {
         next = due + period;
         if (next < sync_at + period - period / 20) next = sync_at + period;
     }
+    pthread_mutex_lock(&c->mu);
+    c->st.died = 1; /* the thread has ended: the host's died() says so unless it closed the core */
+    pthread_mutex_unlock(&c->mu);
     return NULL;
 }
 
 /* ---- the API (ctypes) ---------------------------------------------------------------------------------- */
 
 const char *rt_source_sha256(void) { return RTCORE_SOURCE_SHA256; }
+const char *rt_mode_name(int i) { return i >= 0 && i < M_COUNT ? MODE_NAMES[i] : NULL; }
+const char *rt_fault_name(int i) { return i >= 0 && i < F_COUNT ? FAULT_NAMES[i] : NULL; }
+const char *rt_play_name(int i) { return i >= 0 && i < PLAY_COUNT ? PLAY_NAMES[i] : NULL; }
 int rt_sizeof_config(void) { return (int)sizeof(rt_config); }
 int rt_sizeof_status(void) { return (int)sizeof(rt_status); }
 
@@ -893,7 +908,7 @@ void *rt_create(const rt_config *cfg, int fd) {
         c->controlwords[j] = CW_DISABLE_VOLTAGE;
     }
     if (cfg->io_node) c->node_ids[c->n_nodes++] = cfg->io_node;
-    for (int i = 0; i < c->n_nodes; i++) c->st.nmt_state[i] = 5;
+    for (int i = 0; i < c->n_nodes; i++) c->nmt_state[i] = 5;
     c->moving_buf = -1;
     c->sent_outputs = -1;
     c->st.mode = M_DISABLED;
@@ -913,7 +928,7 @@ void rt_seed(void *h, const int32_t *statusword, const int32_t *position, int32_
     c->st.inputs = inputs;
     for (int i = 0; i < c->n_nodes; i++) {
         c->heartbeat_ns[i] = now_ns;
-        c->st.nmt_state[i] = 5;
+        c->nmt_state[i] = 5;
     }
     c->emcy_len = 0; /* the boot's frames are the boot's: canopen took them */
     c->bus_error = 0;
@@ -968,8 +983,6 @@ int rt_start(void *h) {
         return -1;
     }
     pthread_setname_np(c->thread, "rt-core");
-    c->st.running = 1;
-    c->st.rt_granted = granted;
     pthread_mutex_unlock(&c->mu);
     return granted;
 }
@@ -987,7 +1000,6 @@ void rt_close(void *h) {
     if (was_on) pthread_join(c->thread, NULL);
     pthread_mutex_lock(&c->mu);
     c->thread_on = 0;
-    c->st.running = 0;
     close(c->fd);
     pthread_mutex_unlock(&c->mu);
 }
@@ -1029,7 +1041,7 @@ void rt_enable(void *h, int64_t now_ns) {
     core *c = h;
     pthread_mutex_lock(&c->mu);
     if (c->st.mode == M_DISABLED && c->st.fault_kind == F_NONE) { /* a latched fault wants reset() */
-        c->st.closing = 0;
+        c->closing = 0;
         c->st.mode = M_ENABLING;
         c->enabled_for = 0;
         c->enable_deadline = now_ns + c->cfg.enable_timeout_ns;
@@ -1038,26 +1050,22 @@ void rt_enable(void *h, int64_t now_ns) {
 }
 
 /* A trajectory sampled at the period from its t = 0 (the last sample where it ends): played from the next
- * cycle. 0 taken; 1 the mode refuses motion; 2 too long; 3 a previous one not yet taken. */
+ * cycle, in place of whatever plays (or was handed in and not yet taken: the later play wins, as on the Python
+ * loop). PLAY_TAKEN, PLAY_REFUSED (the mode takes no motion) or PLAY_TOO_LONG. */
 int rt_play(void *h, const double *q, int samples) {
     core *c = h;
-    if (samples < 1 || samples > c->cfg.capacity) return 2;
+    if (samples < 1 || samples > c->cfg.capacity) return PLAY_TOO_LONG;
     pthread_mutex_lock(&c->mu);
-    int mode = c->st.mode, busy = c->pending, k = 1 - c->active;
+    int mode = c->st.mode, k = 1 - c->active;
+    c->pending = 0; /* a play not yet taken is given up: the other buffer is no cycle's until pending says so */
     pthread_mutex_unlock(&c->mu);
-    if (mode != M_HOLDING && mode != M_MOVING) return 1;
-    if (busy) return 3;
-    /* The other buffer is no cycle's until `pending` says so; copied without the lock. */
-    memcpy(c->buf[k], q, sizeof(double) * (size_t)samples * c->cfg.n);
+    if (mode != M_HOLDING && mode != M_MOVING) return PLAY_REFUSED;
+    memcpy(c->buf[k], q, sizeof(double) * (size_t)samples * c->cfg.n); /* without the lock: see above */
     pthread_mutex_lock(&c->mu);
-    if (c->moving_buf == k) { /* cannot be: the active one moves; kept as a guard */
-        pthread_mutex_unlock(&c->mu);
-        return 3;
-    }
     c->buf_len[k] = samples;
     c->pending = 1;
     pthread_mutex_unlock(&c->mu);
-    return 0;
+    return PLAY_TAKEN;
 }
 
 void rt_set_outputs(void *h, int32_t byte) {
@@ -1093,14 +1101,14 @@ int rt_reset(void *h, int64_t now_ns) {
         /* Each node's next heartbeat tells: one whose communication was reset is pre-operational until the
          * NMT start that comes with a reset. */
         for (int i = 0; i < c->n_nodes; i++) {
-            c->st.nmt_state[i] = 5;
+            c->nmt_state[i] = 5;
             c->heartbeat_ns[i] = now_ns;
         }
         for (int j = 0; j < c->cfg.n; j++) c->st.feedback_age[j] = 0;
         c->st.inputs_age = 0;
         c->nmt_grace_until = now_ns + c->cfg.nmt_grace_ns;
         c->host_seen_ns = now_ns;
-        c->st.closing = 0;
+        c->closing = 0;
     }
     pthread_mutex_unlock(&c->mu);
     return was;
@@ -1111,7 +1119,7 @@ int rt_reset(void *h, int64_t now_ns) {
 void rt_disable(void *h) {
     core *c = h;
     pthread_mutex_lock(&c->mu);
-    c->st.closing = 1;
+    c->closing = 1;
     int m = c->st.mode;
     if (m == M_HOLDING || m == M_MOVING) begin_ramp(c, M_DISABLING);
     else if (m == M_STOPPING) c->after_ramp = M_DISABLING;
@@ -1125,14 +1133,6 @@ void rt_host_alive(void *h) {
     core *c = h;
     pthread_mutex_lock(&c->mu);
     c->host_calls++;
-    pthread_mutex_unlock(&c->mu);
-}
-
-/* The heartbeats count from now: after a node's boot-up or a reset of its communication. */
-void rt_heartbeats_from(void *h, int64_t now_ns) {
-    core *c = h;
-    pthread_mutex_lock(&c->mu);
-    for (int i = 0; i < c->n_nodes; i++) c->heartbeat_ns[i] = now_ns;
     pthread_mutex_unlock(&c->mu);
 }
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import enum
 import gc
 import logging
+import math
 import os
 import queue
 import sys
@@ -59,6 +60,12 @@ class Mode(enum.Enum):
 
 
 FOLLOWING = (Mode.HOLDING, Mode.MOVING, Mode.STOPPING)  # modes in which every drive must be enabled
+
+
+def last_sample(duration: float, period: float) -> int:
+    """The index of a trajectory's last setpoint, sampled at the period from t = 0 with its end as the last (either
+    stream: the same samples, the same cycle it ends on)."""
+    return int(math.ceil(duration / period - 1e-9))
 
 
 class ControlError(CellError, RuntimeError):
@@ -531,10 +538,10 @@ class ControlLoop:
             return self._hold
         if self.mode is Mode.MOVING:
             traj = self._trajectory
-            t = self._sample * self.period
+            last = last_sample(traj.duration, self.period)
+            q = traj.sample(min(self._sample * self.period, traj.duration))[0]
             self._sample += 1
-            q = traj.sample(t)[0]
-            if t >= traj.duration:
+            if self._sample > last:
                 self.mode, self._hold, self._trajectory = Mode.HOLDING, q, None
             return q
         return self._ramp.next()

@@ -35,7 +35,7 @@ from canopen.emcy import EmcyError
 from app.control import cia402
 from app.control.clock import Clock
 from app.control.fdbus import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG
-from app.control.loop import ControlError, Mode, Status, report_disable, wait_for
+from app.control.loop import ControlError, Mode, Status, last_sample, report_disable, wait_for
 from app.control.master import NMT_GRACE_HEARTBEATS, NMT_START, Master
 from app.control.settings import ControlSettings
 from app.control.supervisor import Fault, FaultKind
@@ -46,15 +46,14 @@ log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("_rtcore.c")
 LIBRARY = Path(__file__).with_name("_rtcore.so")
-MAXJ, MAXNODES, MAXWARN = 8, 9, 32
+MAXJ, MAXWARN = 8, 32
 CORE_PRIORITY = 80  # SCHED_FIFO of the core where [control] realtime_priority leaves it 0: it works µs a period
 MAX_SECONDS = 60.0  # the longest trajectory one play() may hand the core
 PASS_PER_CYCLE = 8  # pass-through frames (SDO, NMT) the core sends a cycle at most, after its own (_rtcore.c)
-# The order of the C enums.
-MODES = (Mode.DISABLED, Mode.ENABLING, Mode.HOLDING, Mode.MOVING, Mode.STOPPING, Mode.FAULTED, Mode.DISABLING)
-KINDS = (None, FaultKind.STOP_REQUEST, FaultKind.ESTOP, FaultKind.DRIVE_FAULT, FaultKind.EMCY, FaultKind.HEARTBEAT,
-         FaultKind.FEEDBACK_LOST, FaultKind.FOLLOWING_ERROR, FaultKind.MISSED_DEADLINES, FaultKind.BUS_OFF,
-         FaultKind.INVALID_SETPOINT, FaultKind.ENABLE_TIMEOUT, FaultKind.HOST_TIMEOUT)
+# The C enums by the names the core gives them (rt_mode_name, rt_fault_name, rt_play_name), read at load.
+MODES: tuple[Mode, ...] = ()
+KINDS: tuple[FaultKind | None, ...] = ()
+PLAY_ANSWERS: tuple[str, ...] = ()
 
 _i32, _i64, _f64 = ctypes.c_int32, ctypes.c_int64, ctypes.c_double
 
@@ -73,13 +72,11 @@ class RtConfig(ctypes.Structure):
 
 
 class RtStatus(ctypes.Structure):
-    _fields_ = [("mode", _i32), ("fault_kind", _i32), ("also", _i32), ("running", _i32), ("rt_granted", _i32),
-                ("died", _i32), ("fault_cycle", _i64), ("fault_time_ns", _i64), ("cycle", _i64),
-                ("missed", _i64), ("count", _i64), ("syncs", _i64), ("send_errors", _i64), ("tx_busy", _i64),
+    _fields_ = [("mode", _i32), ("fault_kind", _i32), ("also", _i32), ("died", _i32), ("fault_cycle", _i64),
+                ("fault_time_ns", _i64), ("cycle", _i64), ("missed", _i64), ("count", _i64), ("tx_busy", _i64),
                 ("q_command", _f64 * MAXJ), ("q_actual", _f64 * MAXJ), ("statusword", _i32 * MAXJ),
                 ("feedback_age", _i32 * MAXJ), ("outputs", _i32), ("inputs", _i32), ("inputs_age", _i32),
-                ("nmt_state", _i32 * MAXNODES), ("bits", _f64), ("mem_locked", _i32), ("closing", _i32),
-                ("fault_msg", ctypes.c_char * 256)]
+                ("mem_locked", _i32), ("bits", _f64), ("fault_msg", ctypes.c_char * 256)]
 
 
 class RtEmcy(ctypes.Structure):
@@ -96,8 +93,16 @@ _why: str | None = None
 _loaded = False
 
 
+def _names(fn: Callable[[int], bytes | None]) -> list[str]:
+    out, i = [], 0
+    while (name := fn(i)) is not None:
+        out.append(name.decode())
+        i += 1
+    return out
+
+
 def _load() -> None:
-    global _lib, _why, _loaded
+    global _lib, _why, _loaded, MODES, KINDS, PLAY_ANSWERS
     _loaded = True
     if not LIBRARY.exists():
         _why = f"{LIBRARY.name} is not built (python -m app.kinematics.build)"
@@ -115,6 +120,15 @@ def _load() -> None:
     if lib.rt_sizeof_config() != ctypes.sizeof(RtConfig) or lib.rt_sizeof_status() != ctypes.sizeof(RtStatus):
         _why = f"{LIBRARY.name}: its structures differ from app/control/rtcore.py's"
         return
+    for fn in (lib.rt_mode_name, lib.rt_fault_name, lib.rt_play_name):
+        fn.argtypes, fn.restype = [ctypes.c_int], ctypes.c_char_p
+    try:
+        MODES = tuple(Mode(n) for n in _names(lib.rt_mode_name))
+        KINDS = tuple(FaultKind(n) if n else None for n in _names(lib.rt_fault_name))
+    except ValueError as e:
+        _why = f"{LIBRARY.name} names a mode or fault app/control does not know: {e}"
+        return
+    PLAY_ANSWERS = tuple(_names(lib.rt_play_name))
     p = ctypes.c_void_p
     lib.rt_create.restype = p
     lib.rt_create.argtypes = [ctypes.POINTER(RtConfig), ctypes.c_int]
@@ -340,7 +354,6 @@ class CoreLoop:
         self.io = settings.valves.io
         self.timing = CoreTiming(self)
         self.periodic_sync = False
-        self.died: BaseException | None = None
         self._started = False
         self._lock = threading.Lock()  # one caller hands the core a buffer at a time
         n = len(settings.bus.nodes)
@@ -348,6 +361,7 @@ class CoreLoop:
         pos = (_i32 * n)(*master.position)
         core.lib.rt_seed(core.handle, sw, pos, master.inputs, clock.now_ns())
         self._fault: Fault | None = None
+        self._also = 0  # the kinds logged as also latched
         self._fault_lock = threading.Lock()
 
     # ---- commands -----------------------------------------------------------------------------------
@@ -386,24 +400,20 @@ class CoreLoop:
         st = self.status
         if st.mode not in (Mode.HOLDING, Mode.MOVING):
             raise ControlError(f"cannot move while {st.mode.value}" + (f" ({st.fault})" if st.fault else ""))
-        k = int(np.ceil(trajectory.duration / self.period - 1e-9))
+        k = last_sample(trajectory.duration, self.period)
         t = np.minimum(np.arange(k + 1) * self.period, trajectory.duration)
         q = np.ascontiguousarray(trajectory.sample_many(t)[0], dtype=np.float64)
         if q.shape[0] > self.core.config.capacity:
             raise ControlError(f"a motion of {trajectory.duration:.1f} s is longer than the core takes "
                                f"({MAX_SECONDS:.0f} s)")
         ptr = q.ctypes.data_as(ctypes.POINTER(_f64))
-        with self._lock:
-            for _ in range(1000):
-                r = self.core.lib.rt_play(self.core.handle, ptr, q.shape[0])
-                if r != 3:
-                    break
-                time.sleep(self.period / 4)  # the previous buffer is taken at the next cycle
-        if r == 1:
+        with self._lock:  # one caller hands the core a buffer at a time; the later play wins, as on the Python loop
+            r = self.core.lib.rt_play(self.core.handle, ptr, q.shape[0])
+        if r == PLAY_ANSWERS.index("refused: the mode takes no motion"):
             st = self.status
             raise ControlError(f"cannot move while {st.mode.value}" + (f" ({st.fault})" if st.fault else ""))
         if r != 0:
-            raise ControlError(f"the real-time core refused the motion (code {r})")
+            raise ControlError(f"the real-time core: the motion {PLAY_ANSWERS[r]}")
 
     def set_valves(self, outputs: ValveOutputs) -> None:
         io = self.io
@@ -457,10 +467,15 @@ class CoreLoop:
                 if f is None or f.cycle != s.fault_cycle or f.kind is not kind:
                     f = self._fault = Fault(kind, self._message(kind, s.fault_msg.decode(errors="replace")),
                                             s.fault_cycle, s.fault_time_ns)
+                    self._also = 1 << s.fault_kind
                     log.error("control: FAULT %s; valves safe", f)
                 fault = f
+                for k, other in enumerate(KINDS):  # as the Python loop logs them: each further cause once
+                    if other is not None and s.also >> k & 1 and not self._also >> k & 1:
+                        log.error("control: also %s (latched: %s)", other.value, f)
+                self._also |= s.also
             else:
-                self._fault = None
+                self._fault, self._also = None, 0
         io = self.io
         out = s.outputs
         fresh = s.inputs_age <= self.settings.feedback_timeout
@@ -502,6 +517,13 @@ class CoreLoop:
     def running(self) -> bool:
         """The core's thread is started and not yet closed."""
         return self._started
+
+    @property
+    def died(self) -> BaseException | None:
+        """Why the core's thread ended while the cell still counted on it (None while it runs, or once closed)."""
+        if self._started and self.core.status().died:
+            return ControlError("the real-time core's thread has ended")
+        return None
 
     @property
     def bits(self) -> float:

@@ -22,7 +22,8 @@ from typing import Any, Protocol
 
 from app.cell.cycle import FAULT, HOMING, IDLE, PAUSED, RUNNING, STOPPING, Cycle
 from app.cell.traybook import EMPTY, FAILED, PLANTED, UNKNOWN, TrayBook, TrayFull
-from app.control.loop import ControlLoop, Mode, Status
+from app.control.loop import Mode, Status
+from app.control.stream import SetpointStream
 from app.record.sink import Sink
 from app.service import operator
 from app.service.ctlsocket import COMMANDS
@@ -47,7 +48,7 @@ class ServedCell(Protocol):
 
     cycle: Cycle
     book: TrayBook
-    loop: ControlLoop
+    loop: SetpointStream
     t: float  # the cell's time of the next step (s, the monotonic clock)
 
     def step(self) -> None: ...

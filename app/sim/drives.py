@@ -35,7 +35,7 @@ from app.control.fdbus import FdBus, pair
 from app.control.loop import Status, realtime
 from app.control.master import Master
 from app.control.settings import ControlSettings
-from app.control.stream import Loop, open_stream
+from app.control.stream import SetpointStream, open_stream
 from app.sim import child
 from app.sim.nodes import EMCY_HEARTBEAT, SYNC_WATCHDOG, SimDrive, SimIoNode, SimNode
 from app.sim.od import drive_od
@@ -269,7 +269,7 @@ class SimRig:
     settings: ControlSettings
     sim: SimulatedDrives
     master: Master
-    loop: Loop
+    loop: SetpointStream
     clock: Clock
     lockstep: bool
 
