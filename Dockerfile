@@ -21,7 +21,7 @@ COPY . .
 ARG OPENNI2=
 RUN if [ -n "$OPENNI2" ]; then mkdir -p /usr/lib/OpenNI2 && cp -r "$OPENNI2"/. /usr/lib/OpenNI2/; fi
 # The C kernels of the IK and the planner, compiled for this CPU; the default configuration must be valid.
-RUN python3 -m app.kinematics.build && python3 -m app config check app/cell.toml
+RUN python3 -m app.build && python3 -m app config check app/cell.toml
 # docker stop sends SIGTERM: the current cutting is finished or aborted safely, then exit 0 (--stop-timeout
 # must exceed service.stop_timeout).
 STOPSIGNAL SIGTERM

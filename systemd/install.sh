@@ -34,7 +34,7 @@ tar -C "$SRC" --exclude=./.git --exclude=./.venv --exclude=./out --exclude='*.so
 "$PREFIX/.venv/bin/python" -c "import torch" 2>/dev/null \
     || { say "no torch: install NVIDIA's torch wheel for JetPack 6 into the system python first"; exit 1; }
 "$PREFIX/.venv/bin/pip" install --quiet -r "$PREFIX/requirements.txt"
-(cd "$PREFIX" && .venv/bin/python -m app.kinematics.build)
+(cd "$PREFIX" && .venv/bin/python -m app.build)
 
 # The configuration with the cell's defaults, written once: the operator's edits survive reinstalls.
 install -d -m 0750 -o root -g "$USER_NAME" "$ETC"

@@ -1,3 +1,4 @@
+import contextlib
 import os
 
 import numpy as np
@@ -32,6 +33,28 @@ def need_core() -> None:
 @pytest.fixture
 def core_built() -> None:
     need_core()
+
+
+@pytest.fixture(scope="session")
+def recorded_twin():
+    """A context for a twin run recorded as the cell records (the shipped weights' and calibration's names in it):
+    `with recorded_twin(cfg, path, detector, sim_config, work) as run:` the caller starts and steps it; the run
+    and the recording are closed whatever happens."""
+    from app import calibration, cli
+    from app.record.recorder import for_cell
+    from app.sim import cell as sim_cell
+
+    @contextlib.contextmanager
+    def make(cfg, path, detector, sc, work):
+        rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
+        run = sim_cell.TwinRun(cfg, detector, sc, work, sink=rec)
+        try:
+            yield run
+        finally:
+            run.close()
+            rec.close()
+
+    return make
 
 
 @pytest.fixture

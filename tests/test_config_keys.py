@@ -5,7 +5,7 @@ import pytest
 import tomllib
 
 from app import config
-from app.cell.cycle import CycleConfig
+from app.cell.values import CycleConfig
 
 SHIPPED = tomllib.loads(config.DEFAULT_PATH.read_text(encoding="utf-8"))
 

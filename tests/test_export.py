@@ -28,24 +28,19 @@ def cfg():
 
 
 @pytest.fixture(scope="module")
-def missed_run(cfg, tmp_path_factory):
+def missed_run(cfg, tmp_path_factory, recorded_twin):
     """Two cuttings of the twin under the shipped detector, recorded: the jaws push the first aside at its first
     grasp (a miss), the cell goes for it again and sticks it, then the next."""
     tmp = tmp_path_factory.mktemp("export")
     path = tmp / "line.mcap"
-    rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
-    run = sim_cell.TwinRun(cfg, cli.open_detector(None), sim_cell.SimConfig(
-        cuttings=2, seed=4, nudge_probability=1.0, feed_gap=(0.16, 0.18), unfit=0.0), tmp / "work", sink=rec)
-    run.start()
-    try:
+    sc = sim_cell.SimConfig(cuttings=2, seed=4, nudge_probability=1.0, feed_gap=(0.16, 0.18), unfit=0.0)
+    with recorded_twin(cfg, path, cli.open_detector(None), sc, tmp / "work") as run:
+        run.start()
         while not run.cycle.records and run.t < 30.0:
             run.step()
         run.world.wc = replace(run.world.wc, nudge_probability=0.0)
         while len(run.cycle.records) < 2 and run.t < 60.0:
             run.step()
-    finally:
-        run.close()
-        rec.close()
     records = [r for r in run.cycle.records]
     assert [r.outcome for r in records][:1] == ["missed"]
     return path, records

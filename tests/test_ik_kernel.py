@@ -13,8 +13,8 @@ import sys
 import numpy as np
 import pytest
 
-from app import transforms
-from app.kinematics import build, ik
+from app import build, transforms
+from app.kinematics import ik
 from app.kinematics.fk import fk
 
 TOL = 1e-12
@@ -27,8 +27,8 @@ def kernel():
         return ik._ikc.solve
     if os.environ.get("CI") == "true":
         pytest.fail("CI=true: the C IK kernel app.kinematics._ikc must be importable "
-                    "(build it with python -m app.kinematics.build)")
-    pytest.skip("the C IK kernel is not built (python -m app.kinematics.build); ik.solve runs _solve_py")
+                    "(build it with python -m app.build)")
+    pytest.skip("the C IK kernel is not built (python -m app.build); ik.solve runs _solve_py")
 
 
 def assert_same(got, want):
@@ -290,9 +290,10 @@ def test_no_reference_leaks(kernel, arm):
 
 
 def test_a_build_of_another_source_is_not_used(kernel, monkeypatch):
-    assert ik._load_kernel() is ik._ikc
+    assert build.load_kernel(build.IKC) == (ik._ikc, None)
     monkeypatch.setattr(ik._ikc, "SOURCE_SHA256", "0" * 64)  # as if _ikc.c had changed since the build
-    assert ik._load_kernel() is None
+    kernel, why = build.load_kernel(build.IKC)
+    assert kernel is None and "another version of _ikc.c" in why
 
 
 # --- the build script ---------------------------------------------------------------------------------

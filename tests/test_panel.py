@@ -271,7 +271,7 @@ def test_a_fault_is_said_in_words_an_operator_can_act_on():
 
 
 def test_the_figures_count_a_retried_cutting_once_and_judge_only_what_the_cell_measured():
-    from app.cell.cycle import CuttingRecord
+    from app.cell.values import CuttingRecord
 
     cfg = config.load()
     incl = np.radians(75)

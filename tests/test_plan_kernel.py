@@ -13,8 +13,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from app import transforms
-from app.kinematics import build
+from app import build, transforms
 from app.kinematics.fk import tool_velocity_batch
 from app.planning import moves, poly353, pso
 from app.planning.poly353 import Limits
@@ -29,8 +28,8 @@ def kernel():
         return poly353._plan353c
     if os.environ.get("CI") == "true":
         pytest.fail("CI=true: the C planning kernel app.planning._plan353c must be importable "
-                    "(build it with python -m app.kinematics.build)")
-    pytest.skip("the C planning kernel is not built (python -m app.kinematics.build); poly353 runs numpy")
+                    "(build it with python -m app.build)")
+    pytest.skip("the C planning kernel is not built (python -m app.build); poly353 runs numpy")
 
 
 @pytest.fixture
@@ -297,9 +296,10 @@ def test_the_kernel_checks_its_arguments(kernel, arm, move):
 
 
 def test_a_build_of_another_source_is_not_used(kernel, monkeypatch):
-    assert poly353._load_kernel() is poly353._plan353c
+    assert build.load_kernel(build.PLAN353C) == (poly353._plan353c, None)
     monkeypatch.setattr(poly353._plan353c, "SOURCE_SHA256", "0" * 64)  # as if _plan353c.c had changed
-    assert poly353._load_kernel() is None
+    kernel, why = build.load_kernel(build.PLAN353C)
+    assert kernel is None and "another version of _plan353c.c" in why
 
 
 def test_without_the_kernel_the_reference_runs(arm, move, reference):

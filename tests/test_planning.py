@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from app import layout
-from app.cell.cycle import Cycle, CycleConfig
+from app.cell.cycle import Cycle
+from app.cell.values import CycleConfig
 from app.cli import main
 from app.errors import OutOfLimits
 from app.kinematics import ik

@@ -65,21 +65,16 @@ def cfg():
 
 
 @pytest.fixture(scope="module")
-def sim_recording(cfg, tmp_path_factory):
+def sim_recording(cfg, tmp_path_factory, recorded_twin):
     """One cutting of the sim cell (real cycle, localiser, tracker, planner, control stack), recorded."""
     tmp = tmp_path_factory.mktemp("rec")
     path = tmp / "run.mcap"
     det = PixelKeyedDetector()
-    rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
-    cell = sim_cell.TwinRun(cfg, det, sim_cell.SimConfig(cuttings=1, seed=4, unfit=0.0), tmp / "work", sink=rec)
-    det.watch(cell.camera)
-    cell.start()
-    try:
+    with recorded_twin(cfg, path, det, sim_cell.SimConfig(cuttings=1, seed=4, unfit=0.0), tmp / "work") as cell:
+        det.watch(cell.camera)
+        cell.start()
         while not cell.done():
             cell.step()
-    finally:
-        cell.close()
-        rec.close()
     return path, det
 
 

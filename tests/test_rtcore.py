@@ -173,7 +173,7 @@ def test_a_reset_starts_a_drive_that_fell_back_to_pre_operational(settings, cfg,
 
 def test_without_the_core_the_python_loop_runs_and_says_so(settings, cfg, monkeypatch, caplog):
     monkeypatch.setattr(rtcore, "_loaded", True)
-    monkeypatch.setattr(rtcore, "_why", "_rtcore.so is not built (python -m app.kinematics.build)")
+    monkeypatch.setattr(rtcore, "_why", "_rtcore.so is not built (python -m app.build)")
     with caplog.at_level(logging.WARNING):
         rig = control_on_sim(settings, cfg.arm.home, lockstep=True)
     try:

@@ -34,7 +34,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     checks = {m: planner.check(model, pl.trajectory, w) for m, pl in plans.items()}
     out = {
         "pso_ms": statistics.median(times) * 1e3,
-        "plan_kernel": poly353.KERNEL,  # "c": the compiled kernel ran the swarm (app.kinematics.build)
+        "plan_kernel": poly353.KERNEL,  # "c": the compiled kernel ran the swarm (app.build)
         "pso_duration_s": plans["pso"].duration,
         "pso_basic_duration_s": plans["pso-basic"].duration,
         "pso_printed_duration_s": plans["pso-printed"].duration,

@@ -24,8 +24,9 @@ import numpy as np
 
 from app.calibration import CameraInfo
 from app.cell.arm import LoopArm
-from app.cell.cycle import Arm, Cycle, CycleConfig, Tracks
+from app.cell.cycle import Arm, Cycle, Tracks
 from app.cell.traybook import TrayBook
+from app.cell.values import CycleConfig
 from app.config import CellConfig
 from app.control.clock import Clock
 from app.control.settings import ControlSettings
@@ -72,10 +73,8 @@ def make_cycle(cfg: CellConfig, model: ArmModel, arm: Arm | None, tracks: Tracks
     """The cycle as the cell runs it: the configured motion, the cell's geometry with the camera's mount where
     the calibration puts it, stepped at the control period. Replay asks the same one to choose."""
     control_period = period if period is not None else ControlSettings.from_config(cfg).period
-    cycle = Cycle(cfg, model, arm, tracks, book, CycleConfig.from_config(cfg), sink=sink or NullSink(),
-                  geometry=CellGeometry(cfg, model, T_base_camera))
-    cycle.model_period = control_period
-    return cycle
+    return Cycle(cfg, model, arm, tracks, book, CycleConfig.from_config(cfg), sink=sink or NullSink(),
+                 geometry=CellGeometry(cfg, model, T_base_camera), model_period=control_period)
 
 
 class Cell:

@@ -23,17 +23,20 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from typing import Protocol
 
 import numpy as np
 
+from app.cell.beltvalve import BeltValve
 from app.cell.grading import Grader, GradingConfig
+from app.cell.ledger import ZoneLedger
 from app.cell.motion import Motion
 from app.cell.targets import Choice, Targets
 from app.cell.transfer import Ranked, Transfers
 from app.cell.traybook import RESERVED, TrayBook, TrayFull
-from app.config import CellConfig, ConfigError
+from app.cell.values import CuttingRecord, CycleConfig, GripperConfig
+from app.config import CellConfig
 from app.errors import PlanningError
 from app.kinematics.fk import fk
 from app.kinematics.model import ArmModel
@@ -42,16 +45,11 @@ from app.perception.belt import BeltTimeline
 from app.perception.tracker import TrackState
 from app.planning import planner
 from app.planning.collision import CellGeometry
-from app.planning.planner import CellPlanner
 from app.planning.trajectory import JointTrajectory
 from app.record.sink import NullSink, Sink
 
 log = logging.getLogger("cell")
 
-SAME_STEM_LENGTH = 0.09  # m up the stem from a petiole where another petiole is of the same cutting (the tracker's)
-# m between the cut ends paired with two petioles on one axis beyond which they are of two cuttings (two tracks of one
-# petiole differ by a few mm where one was paired with a root or a leaf's edge)
-OTHER_END = 0.03
 # m: the stem below the closed jaws, measured from the tool, may differ this much from the length measured on the
 # belt; more is a cut end confused, and the measured length stands
 HANGING_TOLERANCE = 0.005
@@ -125,120 +123,27 @@ class Tracks(Protocol):
     def cut_end(self, ident: int, stamp: float) -> np.ndarray | None: ...
 
 
-@dataclass(frozen=True)
-class CycleConfig:
-    # The via points, m: above the belt after the grasp and above the target before it (lift), above the insertion
-    # pose along the stem (approach: the cut end clears the medium) and back along it after the release (retract).
-    # The spline through them rises about twice as high between them (app.planning.topp); within 70 % of these
-    # heights of either end it keeps within 2 mm of the straight line along the via point's axis.
-    lift: float = 0.025
-    approach: float = 0.025
-    retract: float = 0.025
-    close_s: float = 0.10  # pneumatic actuation times
-    open_s: float = 0.08
-    push_s: float = 0.15
-    method: CellPlanner = CellPlanner.TOPP
-    max_sigma: float = 0.002  # m: a target whose predicted position is less certain is refused
-    max_yaw_sigma: float = math.radians(3)  # the jaws tolerate a turn of 20°; the yaw must be far surer
-    # m: the petiole → cut end length sets the depth one for one (25–30 mm allowed around 27.5): a target whose
-    # length is less certain waits for more frames (the belt holds it), and rides off if they never make it so
-    max_length_sigma: float = 0.0005
-    yaw_replan: float = math.radians(5)  # a precomputed plan whose target's yaw has since moved this far is redone
-    plan_compute_s: float = 0.05  # s a choice and its plan take on the target device, when made at the start
-    # s a bend's search (topp.bend) may take on the target device: searched only where the belt's valve has nothing
-    # due sooner, for the cycle's step that switches it waits on the search
-    bend_s: float = 0.3
-    intercept_iterations: int = 3
-    retries: int = 1  # a cutting the jaws closed beside is gone for again this often, while it is a target
-    # s the belt stands for a cutting in the pick zone that is no target yet (a miss being found again, a track
-    # still uncertain) before it runs on and lets that cutting go
-    hold_s: float = 2.0
-    # Where the belt holds a target the arm cannot be at in time: this share of the pick zone's length from its
-    # upstream end (in the middle the camera sees it best and the arm reaches it soonest).
-    hold_at: float = 0.5
-
-    @classmethod
-    def from_config(cls, cfg: CellConfig) -> CycleConfig:
-        """The [motion] table of the cell configuration (the planner, the via points' heights, the valves'
-        actuation times, retries); the defaults where it has none."""
-        if "motion" not in cfg.tables:
-            return cls()
-        r = cfg.section("motion")
-        method = r.string("planner") if r.has("planner") else cls.method
-        if method not in planner.CELL_PLANNERS:
-            raise ConfigError(cfg.path, "motion.planner", f"one of {', '.join(planner.CELL_PLANNERS)}", method)
-        method = CellPlanner(method)
-        kw: dict = {"method": method}
-        for key in ("lift", "approach", "retract", "close_s", "open_s", "push_s", "hold_s"):
-            if r.has(key):
-                kw[key] = r.number(key, positive=True)
-        if r.has("retries"):
-            kw["retries"] = r.integer("retries", minimum=0)
-        if r.has("hold_at"):
-            kw["hold_at"] = r.number("hold_at", nonneg=True)
-            if kw["hold_at"] > 1:
-                raise ConfigError(cfg.path, "motion.hold_at", "a share of the pick zone, 0 to 1", kw["hold_at"])
-        return cls(**kw)
-
-
-@dataclass
-class CuttingRecord:
-    track: int
-    cell: int | None
-    t_start: float
-    t_grasp: float = math.nan
-    t_insert: float = math.nan
-    t_end: float = math.nan
-    target_xyz: list[float] = field(default_factory=list)
-    grasp_tool_xyz: list[float] = field(default_factory=list)
-    insert_tool_xyz: list[float] = field(default_factory=list)
-    stem_length: float = math.nan
-    stem_length_sigma: float = math.nan  # its 1-σ as measured when chosen (m)
-    outcome: str = ""
-    plan_s: list[float] = field(default_factory=list)
-    inclination: float = math.nan  # rad, as planned for the cell
-    turn: float = math.nan  # rad, of the insertion about the vertical (layout.insertion_pose)
-    rank_s: float = math.nan  # s computing the transfer's candidates, while the arm went for the cutting
-    tracks_stamp: float = math.nan  # stamp of the newest frame in the tracks when the jaws closed
-    retry: bool = False  # missed, and to be gone for again (its track disturbed, a target once more)
-    fault: str = ""  # the fault that ended the cycle while this cutting was in hand
-    # s: per leg (approach, transfer) the longer of the joints' rest-to-rest time and the TCP's straight line at
-    # its speed limit, plus the valves' times; lower_bound_joint_s counts the joints alone
-    lower_bound_s: float = math.nan
-    lower_bound_joint_s: float = math.nan
-
-
 class Cycle:
     def __init__(self, cfg: CellConfig, model: ArmModel, arm: Arm, tracks: Tracks, book: TrayBook,
                  cc: CycleConfig | None = None, sink: Sink | None = None,
-                 geometry: CellGeometry | None = None, grading: GradingConfig | None = None) -> None:
+                 geometry: CellGeometry | None = None, grading: GradingConfig | None = None,
+                 model_period: float = 0.004) -> None:
         self.cfg, self.model, self.arm, self.tracker, self.book = cfg, model, arm, tracks, book
         self.cc = cc or CycleConfig()
         self.geometry = geometry or CellGeometry(cfg, model)
         self.motion = Motion(model, self.geometry, self.cc.method)
-        self.grader = Grader(grading or GradingConfig.from_config(cfg))
+        self.gripper = GripperConfig.from_config(cfg)
+        self.grader = Grader(grading or GradingConfig.from_config(cfg), self.gripper, self.cc.max_length_sigma)
         self.targets = Targets(cfg, self.cc, self.motion, tracks, self.grader)
+        self.model_period = model_period  # the stepping period: a precomputed plan must start within half of it
         # The belt's commands, shared with the tracks; a cycle that only plans transfers has no tracks.
-        self.belt: BeltTimeline = tracks.belt if tracks is not None else BeltTimeline(0.0, running=True)
-        self._belt_on = False  # what the belt's valve was last told
+        belt = tracks.belt if tracks is not None else BeltTimeline(0.0, running=True)
+        self.valve = BeltValve(belt, arm, model_period, self.cc.hold_s)
+        self.belt = belt
         self._closed_at = math.nan  # when the gripper's valve closed the jaws on the current cutting
-        self._stood_since: float | None = None  # the belt stands for a cutting that is no target yet
-        # Tracks that left the pick zone untaken, and why the cell refused each (the report's `refused`), or why
-        # grading rejected it (`rejected`); where each was last seen (x, y).
-        self.left: dict[int, str] = {}
-        self.rejected: dict[int, str] = {}
-        self.left_xy: dict[int, tuple[float, float]] = {}
-        self._left_axis: dict[int, tuple[float, float]] = {}  # (yaw, petiole → cut end length) as each left
-        self._axis_seen: dict[int, tuple[float, float]] = {}
-        self._same: set[int] = set()  # tracks on the stem of a cutting counted as it left
-        self._announced: set[int] = set()  # verdicts recorded
-        self._last_seen: dict[int, float] = {}
-        self._gone: set[int] = set()  # tracks whose cutting the gripper took
-        self._real: set[int] = set()  # tracks once confirmed: cuttings (an unconfirmed one may be a leaf's glint)
-        self._scan_at = 0.0
-        self.belt_stops = 0  # times the cell stopped the belt to hold a target (or to stop)
         self.transfers = Transfers(cfg, self.cc, self.motion)
         self.sink = sink or NullSink()
+        self.zone = ZoneLedger(cfg, self.grader, self.targets, self.sink)
         self._now = 0.0
         self._state = IDLE
         self.fault: str | None = None  # the cause of the fault the cycle is in
@@ -252,7 +157,6 @@ class Cycle:
         self._retry_at = 0.0
         self._fresh_lead = self.cc.plan_compute_s
         self._next_fresh = False
-        self.model_period = 0.004  # the stepping period: a precomputed plan must start within half of it
         self._cur_lb_from: np.ndarray | None = None
         # The transfer's candidates, ranked while the arm goes for the cutting: for (cell, alpha, stem length).
         self._ranked: Ranked | None = None
@@ -293,7 +197,7 @@ class Cycle:
             self.arm.set_valve("push", False)
             self.state, self.phase = HOMING, Phase.HOMING
             self._go(home, now)
-            self._belt_now(now, True)
+            self.valve.run(now, True)
             log.info("start: homing")
 
     def pause(self) -> None:
@@ -358,8 +262,7 @@ class Cycle:
         the cutting in hand recorded with the cause and its tray cell given back where nothing went into it,
         and nothing left for reset() or the next cutting to trip on."""
         self.arm.stop(cause)
-        self.belt.command(now, False)
-        self._belt_on = False
+        self.valve.halted(now)
         rec = self._cur
         if rec is not None:
             rec.fault, rec.t_end = cause, now
@@ -381,9 +284,8 @@ class Cycle:
         log.error("fault: %s", cause)
 
     def _advance(self, now: float) -> None:
-        self._belt_due(now)
-        if now >= self._scan_at:
-            self._scan_left(now)
+        self.valve.due(now)
+        self.zone.scan(now, self.tracker, self._taken)
         if self.arm.busy():
             return
         if self.phase == Phase.HOMING:  # homed; a stop while homing ends here too, not in a phase it never leaves
@@ -396,7 +298,7 @@ class Cycle:
                 return
             if self.state == STOPPING:
                 self.state, self.phase = IDLE, Phase.NONE
-                self._belt_now(now, False)
+                self.valve.run(now, False)
                 log.info("stopped")
                 return
             self._start_cutting(now)
@@ -423,104 +325,11 @@ class Cycle:
             self.arm.set_valve("push", False)
             self._finish(now)
 
-    # The belt.
-    def _belt_now(self, now: float, running: bool) -> None:
-        """Run (or stop) the belt from now on, whatever was scheduled."""
-        self.belt.command(now, running)
-        self._belt_due(now)
-
-    def _belt_due(self, now: float) -> None:
-        """The belt's valve as its timeline says now (a stop scheduled with a target falls due here)."""
-        want = self.belt.commanded(now + 0.5 * self.model_period)
-        if want != self._belt_on:
-            self.arm.set_valve("belt", want)
-            self._belt_on = want
-            self.belt.command(now, want)  # when it switched, to the control period
-            if want:
-                self._stood_since = None
-            else:
-                self.belt_stops += 1
-
-    def _belt_idle(self, now: float) -> None:
-        """No target: a standing belt runs again, unless a cutting in the pick zone that is no target yet
-        (found again after a miss, still uncertain) has had less than hold_s to become one."""
-        if self.belt.commanded(now) or self.belt.scheduled(now):
-            self._stood_since = None
-            return
-        bx = self.cfg.belt.pick_x
-        waiting = any(bx[0] <= t.xy[0] <= bx[1] for t in self.tracker.tracks()
-                      if t.ident not in self._taken and t.ident not in self.grader.verdict)
-        self._stood_since = now if self._stood_since is None else self._stood_since
-        if not waiting or now - self._stood_since >= self.cc.hold_s:
-            log.info("belt runs: %s", "a cutting in the zone stayed no target" if waiting else "no target in the zone")
-            self._belt_now(now, True)
-
-    def _scan_left(self, now: float) -> None:
-        """Tracks gone past the pick zone untaken (or lost beyond its end): counted with why they were refused."""
-        self._scan_at = now + 0.1
-        end = self.cfg.belt.pick_x[1]
-        tracks = self.tracker.tracks()
-        self._real.update(t.ident for t in tracks if t.confirmed)
-        self._announce(tracks)
-        seen = {t.ident: (float(t.xy[0]), float(t.xy[1])) for t in tracks}
-        axes = {t.ident: (float(t.yaw), float(t.stem_length)) for t in tracks}
-        for ident, (x, y) in list(self._last_seen.items()):
-            if (ident in self._taken or ident in self._gone or ident in self.left or ident in self.rejected
-                    or ident not in self._real or ident in self._same):
-                continue
-            if (ident in seen and seen[ident][0] > end + 0.01) or (ident not in seen and x > end - 0.03):
-                at = seen.get(ident, (x, y))
-                axis = axes.get(ident, self._axis_seen.get(ident, (math.nan, math.nan)))
-                if any(_up_the_stem(at, axis, q, self._left_axis[o]) for o, q in self.left_xy.items()):
-                    self._same.add(ident)  # another petiole of a cutting counted already (a leaf pair up its stem)
-                    continue
-                self.left_xy[ident] = at
-                self._left_axis[ident] = axis
-                for other in self._up_its_stem(ident):  # counted before it, yet of the same cutting: not another
-                    self.rejected.pop(other, None)
-                    self.left.pop(other, None)
-                    self.left_xy.pop(other, None)
-                    self._same.add(other)
-                # A faint track is as often a leaf taken for a petiole as a cutting: it is no target, but it is not
-                # counted as a cutting graded out.
-                verdict = self.grader.final(ident)
-                if verdict is not None and verdict != "faint":
-                    self.rejected[ident] = verdict
-                    log.info("cutting (track %d) rejected into the bin: %s", ident, verdict)
-                    if ident not in self._announced:
-                        self._announced.add(ident)
-                        self.sink.cutting(self._now, {"track": ident, "outcome": "rejected", "reason": verdict})
-                    continue
-                why = verdict or self.targets.refused.get(ident, "not reached in time")
-                self.left[ident] = why
-                log.info("cutting (track %d) left the pick zone unstuck: %s", ident, why)
-        self._last_seen = seen
-        self._axis_seen = axes
-
-    def _up_its_stem(self, ident: int) -> list[int]:
-        """The tracks counted as they left that lie up the stem of track `ident`."""
-        q, axis = self.left_xy[ident], self._left_axis[ident]
-        return [o for o, p in self.left_xy.items() if o != ident and _up_the_stem(p, self._left_axis[o], q, axis)]
-
     def grade(self, tracks: list[TrackState]) -> None:
         """Each frame's tracks judged (a replay judges the same frames the same way)."""
         for t in tracks:
             if t.ident not in self._taken:
                 self.grader.judge(t, tracks)
-
-    def _announce(self, tracks: list[TrackState]) -> None:
-        """Each new verdict into the recording (/cell/cutting, outcome rejected), with what it was judged on, so
-        that a replay can judge the same frames by another rule."""
-        for t in tracks:
-            why = self.grader.verdict.get(t.ident)
-            if why is None or t.ident in self._announced:
-                continue
-            self._announced.add(t.ident)
-            self.sink.cutting(self._now, {"track": t.ident, "outcome": "rejected", "reason": why,
-                                          "xy": t.xy.tolist(), "yaw": float(t.yaw), "stem_length": t.stem_length,
-                                          "stem_length_sigma": t.stem_length_sigma, "confidence": t.confidence,
-                                          "end_hits": t.end_hits, "straightness": t.straightness,
-                                          "hits": t.hits})
 
     def _start_cutting(self, now: float) -> None:
         q_from = self.arm.joints()
@@ -553,9 +362,11 @@ class Cycle:
             self.phase = Phase.WAIT
             self.waiting = "" if self._next is not None else "no target"
             if self._next is None:
-                self._belt_idle(now)
+                bx = self.cfg.belt.pick_x
+                self.valve.idle(now, waiting=any(bx[0] <= t.xy[0] <= bx[1] for t in self.tracker.tracks()
+                                                 if t.ident not in self._taken and t.ident not in self.grader.verdict))
             else:
-                self._schedule_belt(self._next)
+                self.valve.schedule(self._next.belt_stop)
             return
         self.waiting = ""
         t = nxt.track
@@ -609,9 +420,9 @@ class Cycle:
             rec.stem_length = hanging
         # The cutting is off the belt: one laid where it lay (a belt standing still) is another cutting.
         # Its other petioles (leaf pairs up the stem) rise with it: not cuttings leaving the zone untaken.
-        self._gone.update(self.tracker.retire(rec.track))
+        self.zone.gone(self.tracker.retire(rec.track))
         # The arm is ready for the next: the belt brings it (a stop scheduled for this one is taken back).
-        self._belt_now(now, True)
+        self.valve.run(now, True)
         c = self.cc
         found = self.transfer(q, rec.cell, rec.stem_length)
         self._ranked = None
@@ -631,7 +442,7 @@ class Cycle:
                                  bend=True)
         self._next_fresh = False
         if self._next is not None:
-            self._schedule_belt(self._next)
+            self.valve.schedule(self._next.belt_stop)
 
     def _hanging(self, rec: CuttingRecord) -> float | None:
         """The stem below the jaws (m): from where the tool is, by the arm's own joints, to where the cut end lay
@@ -646,11 +457,6 @@ class Cycle:
         d = np.array([math.cos(track.yaw), math.sin(track.yaw)])  # petiole → cut end
         hanging = float((end - np.asarray(rec.grasp_tool_xyz[:2])) @ d)
         return hanging if abs(hanging - rec.stem_length) <= HANGING_TOLERANCE else None
-
-    def _schedule_belt(self, choice: Choice) -> None:
-        """The stop the choice was planned with, on the belt's timeline: the valve follows when it falls due."""
-        if choice.belt_stop is not None:
-            self.belt.command(choice.belt_stop, False)
 
     def _lower_bound(self, q_from: np.ndarray, q_grasp: np.ndarray, q_insert: np.ndarray) -> tuple[float, float]:
         """(with the TCP limit, joints only): per leg the longer of the joints' rest-to-rest time and the TCP's
@@ -681,25 +487,3 @@ class Cycle:
         self.records.append(rec)
         self.sink.cutting(now, asdict(rec))
         self._cur = None
-
-
-def _up_the_stem(p: tuple[float, float], p_axis: tuple[float, float], q: tuple[float, float],
-                 q_axis: tuple[float, float]) -> bool:
-    """A petiole at p lies up the stem of the one at q (within SAME_STEM_LENGTH towards its tip, on its axis): of
-    the same cutting, unless a cut end of its own was seen OTHER_END or more from q's (the next cutting of a
-    row, lying on q's leaves: its cut end a gap, 8 cm or more, from q's). Axes: (yaw petiole → cut end, length
-    to the cut end), NaN where unknown."""
-    yaw, length = q_axis
-    if not math.isfinite(yaw):
-        return False
-    d = np.array([math.cos(yaw), math.sin(yaw)])
-    r = np.array(p) - np.array(q)
-    if not (-SAME_STEM_LENGTH <= float(r @ d) <= 0.0 and abs(float(r[0] * d[1] - r[1] * d[0])) <= 0.006):
-        return False
-    p_yaw, p_length = p_axis
-    if math.isfinite(p_yaw) and math.isfinite(p_length):
-        if not math.isfinite(length):
-            return False
-        p_end = np.array(p) + p_length * np.array([math.cos(p_yaw), math.sin(p_yaw)])
-        return float(np.linalg.norm(p_end - (np.array(q) + length * d))) <= OTHER_END
-    return True

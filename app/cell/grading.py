@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.cell.values import CycleConfig, GripperConfig
 from app.config import CellConfig, ConfigError
 from app.perception.tracker import TrackState
 
@@ -52,7 +53,6 @@ class GradingConfig:
     # m of stem and leaves above the petiole another cutting is taken to have where it crosses this one: the
     # paper's cuttings are 16 cm in all with the petiole about 4 cm from the cut end
     stem_above: float = 0.12
-    reach: float = 0.008  # m past the petiole the jaws hold (half their length)
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> GradingConfig:
@@ -106,11 +106,17 @@ def _segment_distance(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.nda
     return min(point(a0, b0, b1), point(a1, b0, b1), point(b0, a0, a1), point(b1, a0, a1))
 
 
+JAWS = GripperConfig()  # the [gripper] defaults
+
+
 class Grader:
     """The verdicts on the tracks: judge(track, tracks) each time the cycle looks for a target."""
 
-    def __init__(self, cfg: GradingConfig) -> None:
-        self.cfg = cfg
+    def __init__(self, cfg: GradingConfig, gripper: GripperConfig = JAWS,
+                 max_length_sigma: float = CycleConfig.max_length_sigma) -> None:
+        """gripper: where the jaws hold (half their length past the petiole, either way); max_length_sigma: the
+        length is judged against the range once it is known this well, as the target choice asks."""
+        self.cfg, self.gripper, self.max_length_sigma = cfg, gripper, max_length_sigma
         self.verdict: dict[int, str] = {}  # per track, why it was rejected: for good
         self.pending: dict[int, str] = {}  # per track, what its frames show so far that more frames may change
 
@@ -134,7 +140,8 @@ class Grader:
         elif seen_ends and c.min_straight is not None and math.isfinite(t.straightness) \
                 and t.straightness < c.min_straight:
             why = "bent"
-        elif c.length_range is not None and math.isfinite(t.stem_length) and t.stem_length_sigma <= LENGTH_SIGMA:
+        elif (c.length_range is not None and math.isfinite(t.stem_length)
+              and t.stem_length_sigma <= self.max_length_sigma):
             lo, hi = c.length_range
             why = "too short" if t.stem_length < lo else "too long" if t.stem_length > hi else None
         if why in WAITING:  # frames may yet show it: no target for now, judged for good only as it leaves
@@ -154,7 +161,8 @@ class Grader:
         d = np.array([math.cos(t.yaw), math.sin(t.yaw)])  # petiole → cut end
         length = t.stem_length if math.isfinite(t.stem_length) else 0.04
         a1 = t.xy + length * d
-        j0, j1 = t.xy - c.reach * d, t.xy + c.reach * d  # where the jaws hold
+        reach = self.gripper.half_length
+        j0, j1 = t.xy - reach * d, t.xy + reach * d  # where the jaws hold
         for u in tracks:
             if u.ident == t.ident:
                 continue
@@ -189,5 +197,3 @@ CROSSING = 0.001  # m: stem axes this near cross (one lies on the other)
 SAME_STEM = 0.004  # m across this one's axis: a petiole there is on its stem
 SAME_YAW = math.radians(20)
 SAME_END = 0.005  # m: two petioles paired with cut ends this near share the stem
-# m: the length is judged against the range once it is known this well (the cycle's max_length_sigma).
-LENGTH_SIGMA = 0.0005

@@ -8,7 +8,7 @@ from collections import Counter
 import numpy as np
 
 from app import layout
-from app.cell.cycle import CuttingRecord
+from app.cell.values import CuttingRecord
 from app.config import CellConfig
 
 # Su et al. 2024, Tables 6–8: means over 10 groups.

@@ -14,7 +14,8 @@ import numpy as np
 from app import layout
 from app.cell.grading import Grader, GradingConfig
 from app.cell.motion import Motion
-from app.config import CellConfig
+from app.cell.values import CycleConfig, GripperConfig
+from app.config import CellConfig, ConfigError
 from app.errors import NoPath, OutOfLimits, PlanningError, Refused, Unreachable
 from app.kinematics.fk import fk
 from app.perception.belt import BeltTimeline
@@ -61,10 +62,18 @@ def _reason(e: PlanningError) -> str:
 
 
 class Targets:
-    """cc: the CycleConfig (max_sigma, max_yaw_sigma, yaw_replan, intercept_iterations, lift, retract)."""
+    """cc: the cycle's configuration (max_sigma, max_yaw_sigma, yaw_replan, intercept_iterations, lift, retract)."""
 
-    def __init__(self, cfg: CellConfig, cc, motion: Motion, tracks, grader: Grader | None = None) -> None:
+    def __init__(self, cfg: CellConfig, cc: CycleConfig, motion: Motion, tracks, grader: Grader | None = None) -> None:
         self.cfg, self.cc, self.motion, self.tracks = cfg, cc, motion, tracks
+        # A target is taken only where the jaws will close on it: its position and yaw surer than they tolerate.
+        jaws = GripperConfig.from_config(cfg)
+        if cc.max_sigma >= jaws.margin:
+            raise ConfigError(cfg.path, "gripper.margin", f"wider than a target's position is known (max_sigma "
+                              f"{cc.max_sigma} m)", jaws.margin)
+        if 3 * cc.max_yaw_sigma >= jaws.yaw_tolerance:
+            raise ConfigError(cfg.path, "gripper.yaw_tolerance_deg", "more than three times a target's yaw "
+                              f"uncertainty ({math.degrees(cc.max_yaw_sigma):.1f}°)", math.degrees(jaws.yaw_tolerance))
         self.model = motion.model
         self.refused: dict[int, str] = {}  # per track, why it was last not chosen
         self.grader = grader or Grader(GradingConfig(enabled=False))

@@ -12,6 +12,7 @@ import numpy as np
 from app import layout
 from app.cell.motion import Motion
 from app.cell.targets import CLEARANCES
+from app.cell.values import CycleConfig
 from app.config import CellConfig
 from app.errors import PlanningError
 from app.kinematics.fk import fk
@@ -34,7 +35,7 @@ Ranked = tuple[tuple[int, float, float], list[tuple[float, float, np.ndarray | N
 
 
 class Transfers:
-    def __init__(self, cfg: CellConfig, cc, motion: Motion) -> None:
+    def __init__(self, cfg: CellConfig, cc: CycleConfig, motion: Motion) -> None:
         self.cfg, self.cc, self.motion = cfg, cc, motion
         self.model = motion.model
         self._cells = layout.tray_cells(cfg)

@@ -18,7 +18,6 @@ the cell runs the Python loop.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import logging
 import os
 import socket
@@ -26,12 +25,12 @@ import threading
 import time
 import weakref
 from collections.abc import Callable
-from pathlib import Path
 
 import can
 import numpy as np
 from canopen.emcy import EmcyError
 
+from app.build import RTCORE, load_kernel
 from app.control import cia402
 from app.control.clock import Clock
 from app.control.fdbus import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG
@@ -44,8 +43,7 @@ from app.planning.trajectory import JointTrajectory
 
 log = logging.getLogger(__name__)
 
-SOURCE = Path(__file__).with_name("_rtcore.c")
-LIBRARY = Path(__file__).with_name("_rtcore.so")
+LIBRARY = RTCORE.target()
 MAXJ, MAXWARN = 8, 32
 CORE_PRIORITY = 80  # SCHED_FIFO of the core where [control] realtime_priority leaves it 0: it works µs a period
 MAX_SECONDS = 60.0  # the longest trajectory one play() may hand the core
@@ -104,18 +102,8 @@ def _names(fn: Callable[[int], bytes | None]) -> list[str]:
 def _load() -> None:
     global _lib, _why, _loaded, MODES, KINDS, PLAY_ANSWERS
     _loaded = True
-    if not LIBRARY.exists():
-        _why = f"{LIBRARY.name} is not built (python -m app.kinematics.build)"
-        return
-    try:
-        lib = ctypes.CDLL(str(LIBRARY))
-    except OSError as e:
-        _why = f"{LIBRARY.name} does not load: {e}"
-        return
-    lib.rt_source_sha256.restype = ctypes.c_char_p
-    digest = hashlib.sha256(SOURCE.read_bytes()).hexdigest()
-    if lib.rt_source_sha256().decode() != digest:
-        _why = f"{LIBRARY.name} was built from another version of {SOURCE.name} (python -m app.kinematics.build)"
+    lib, _why = load_kernel(RTCORE)
+    if lib is None:
         return
     if lib.rt_sizeof_config() != ctypes.sizeof(RtConfig) or lib.rt_sizeof_status() != ctypes.sizeof(RtStatus):
         _why = f"{LIBRARY.name}: its structures differ from app/control/rtcore.py's"

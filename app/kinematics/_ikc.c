@@ -6,7 +6,7 @@
  * so the two give the same solutions, bit for bit.  Where they could differ, the comments say why
  * they do not.  Read `_solve_py` first; the names here are its names.
  *
- * Built by `python -m app.kinematics.build` (which also turns off FMA contraction: a fused a*b + c
+ * Built by `python -m app.build` (which also turns off FMA contraction: a fused a*b + c
  * rounds once where Python rounds twice).
  *
  * Interface (used by ik.py only):

@@ -13,7 +13,7 @@ Singular poses get a deterministic choice, taken from `ref` (the current joint s
 Every solution is wrapped into the joint ranges where a representative fits; a joint whose range is
 wider than 2π (J6: ±360°) gives one solution per representative that fits.
 
-The scalar path (`solve`) runs in the C kernel `_ikc` (built by `python -m app.kinematics.build`), a
+The scalar path (`solve`) runs in the C kernel `_ikc` (built by `python -m app.build`), a
 line-by-line transcription of `_solve_py`, which stays the readable reference and the fallback where the
 kernel is not built (`KERNEL` says which runs). `_solve_py` is plain Python floats: for one pose that is
 faster than numpy, whose per-call overhead would dominate. `solve_batch` is the vectorised numpy path for
@@ -22,33 +22,18 @@ many poses.
 
 from __future__ import annotations
 
-import hashlib
 import math
 from collections.abc import Sequence
 from math import atan2, cos, sin, sqrt
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
+from app.build import IKC, load_kernel
 from app.errors import OutOfLimits, Unreachable  # the planning family (app.errors), re-exported: ik.Unreachable
 from app.kinematics.model import ArmModel
 
-
-def _load_kernel():
-    """The compiled kernel of `solve` (app.kinematics._ikc), or None: not built, or built from another
-    version of _ikc.c than the one beside it (a build not redone after a change), so `_solve_py` runs."""
-    try:
-        from app.kinematics import _ikc
-    except ImportError:
-        return None
-    src = Path(__file__).with_name("_ikc.c")
-    if src.exists() and getattr(_ikc, "SOURCE_SHA256", None) != hashlib.sha256(src.read_bytes()).hexdigest():
-        return None
-    return _ikc
-
-
-_ikc = _load_kernel()
+_ikc = load_kernel(IKC)[0]  # None: not built or stale, so `_solve_py` runs
 KERNEL = "python" if _ikc is None else "c"  # which runs `solve`, for the benchmark's report
 
 PI = math.pi

@@ -19,7 +19,7 @@
  *   bound keeps below the maximum so far, or a particle's remaining terms once its fitness so far
  *   (a lower bound) is not below its bound.  Each such place says why its bound holds.
  *
- * Built by `python -m app.kinematics.build` (-O3; and FMA contraction off: a fused a*b + c rounds once
+ * Built by `python -m app.build` (-O3; and FMA contraction off: a fused a*b + c rounds once
  * where numpy rounds twice).
  *
  * Interface (used by poly353.py and pso.py only).  Every array is a C-contiguous float64 buffer:

@@ -11,7 +11,7 @@ Scaling every time by λ scales velocity by 1/λ and acceleration by 1/λ² (and
 for any time ratios the smallest feasible scale is known exactly: `feasible_scale`.
 
 `joint_peaks`, `joint_scale`, `tcp_peak` and the 1 kHz check of `stretch_for_tcp` (and the swarm's inner
-loop, see pso) run in the C kernel `_plan353c` (built by `python -m app.kinematics.build`) where it is
+loop, see pso) run in the C kernel `_plan353c` (built by `python -m app.build`) where it is
 built; the numpy functions (`_joint_peaks_py`, `_joint_scale_py`, `_tcp_peak_py`, with `quintic_peaks` and
 `coefficients`, and the grid of JointTrajectory) stay the readable reference and the fallback (`KERNEL`
 says which runs). The TCP speeds and the acceleration peaks agree bit for bit, the velocity peaks (whose
@@ -20,12 +20,11 @@ extrema the kernel finds by another root method) to ~1e-14 relative.
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
+from app.build import PLAN353C, load_kernel
 from app.errors import NoPath, OutOfLimits
 from app.kinematics.fk import tool_velocity_batch
 from app.kinematics.model import ArmModel
@@ -34,20 +33,7 @@ from app.planning.trajectory import JointTrajectory, PolySegment
 TCP_SAMPLES = 12  # per segment, for the TCP speed inside the optimisers; the final check is at 1 kHz
 
 
-def _load_kernel():
-    """The compiled kernel (app.planning._plan353c), or None: not built, or built from another version of
-    _plan353c.c than the one beside it (a build not redone after a change), so the numpy reference runs."""
-    try:
-        from app.planning import _plan353c
-    except ImportError:
-        return None
-    src = Path(__file__).with_name("_plan353c.c")
-    if src.exists() and getattr(_plan353c, "SOURCE_SHA256", None) != hashlib.sha256(src.read_bytes()).hexdigest():
-        return None
-    return _plan353c
-
-
-_plan353c = _load_kernel()
+_plan353c = load_kernel(PLAN353C)[0]  # None: not built or stale, so the numpy reference runs
 KERNEL = "python" if _plan353c is None else "c"  # which runs the planning's inner loops, for the benchmark
 
 

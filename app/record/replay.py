@@ -261,7 +261,7 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
     # (the camera's mount where the recorded calibration puts it) refuses what the live cell refused.
     cycle = make_cycle(cfg, ArmModel.from_config(cfg), None, _Untaken(tracker, taken), None, ctx.T_base_camera)
     if grading is not None:
-        cycle.grader = cycle.targets.grader = Grader(grading)
+        cycle.grader = cycle.targets.grader = Grader(grading, cycle.gripper, cycle.cc.max_length_sigma)
     pending = [t for t in ctx.targets if "q_from" in t and "leave_s" in t and "tracks_stamp" in t]
     target_rows: list[dict] = []
     belt_events = list(ctx.belt)

@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 from app import calibration, config
-from app.cell.cycle import CycleConfig
 from app.cell.grading import GradingConfig
+from app.cell.values import CycleConfig
 from app.control import rtcore
 from app.control.settings import ControlSettings
 from app.panel import settings as panel_settings

@@ -9,7 +9,7 @@ import re
 from collections import Counter
 from collections.abc import Sequence
 
-from app.cell.cycle import CuttingRecord
+from app.cell.values import CuttingRecord
 from app.config import CellConfig
 from app.control.supervisor import Fault, FaultKind
 

@@ -88,7 +88,7 @@ class Service:
         self._last_state = cell.cycle.state
         # Figures: the shift is this process's life, the tray is since the book's tray last changed.
         self._tray_id, self._tray_from = cell.book.tray_id, len(cell.cycle.records)
-        self._rejected_at_tray = len(cell.cycle.rejected)
+        self._rejected_at_tray = len(cell.cycle.zone.rejected)
         inner = getattr(cell, "cell", None)
         self._nodes = tuple(inner.control.bus.nodes) if inner is not None else ()
         self._cfg = inner.cfg if inner is not None else None
@@ -293,7 +293,7 @@ class Service:
             next_cell = None
         if book.tray_id != self._tray_id:
             self._tray_id, self._tray_from = book.tray_id, len(c.records)
-            self._rejected_at_tray = len(c.rejected)
+            self._rejected_at_tray = len(c.zone.rejected)
             self._event("operator", f"tray {book.tray_id}")
         self._snapshot = {
             "mode": self.settings.mode, "state": c.state, "phase": c.phase, "waiting": c.waiting,
@@ -306,7 +306,7 @@ class Service:
                      "cols": self._cfg.tray.cols if self._cfg else None, "map": list(book.state)},
             "cuttings": {"handled": len({r.track for r in c.records}),  # a miss gone for again counts once
                          "planted": sum(r.outcome == "planted" for r in c.records),
-                         "rejected": len(c.rejected)},
+                         "rejected": len(c.zone.rejected)},
             **self._derived(c, st),
             "events": list(self._events),
             "stopping": self._stop_phase is not None,
@@ -317,7 +317,7 @@ class Service:
         """What the operator's view derives from the cycle, recomputed when a cutting ends or a fault changes,
         else at most every DERIVED_S: the loop's step must not pay for it 250 times a second."""
         now = time.monotonic()
-        key = (len(c.records), len(c.rejected), self._tray_from, c.state, c.phase, c.next_target, st.fault is None,
+        key = (len(c.records), len(c.zone.rejected), self._tray_from, c.state, c.phase, c.next_target, st.fault is None,
                c.book.full, self._stop_phase)
         if key == self._derived_key and now - self._derived_at < DERIVED_S:
             return self._derived_cache
@@ -342,13 +342,13 @@ class Service:
         """This tray's and this shift's figures, recomputed only as cuttings end (they walk the shift's records)."""
         if self._cfg is None:
             return None
-        key = (len(c.records), len(c.rejected), self._tray_from)
+        key = (len(c.records), len(c.zone.rejected), self._tray_from)
         if key != self._figures_key:
             self._figures_key = key
             self._figures_cache = {
-                "tray": operator.figures(c.records[self._tray_from:], len(c.rejected) - self._rejected_at_tray,
+                "tray": operator.figures(c.records[self._tray_from:], len(c.zone.rejected) - self._rejected_at_tray,
                                          self._cfg),
-                "shift": operator.figures(c.records, len(c.rejected), self._cfg)}
+                "shift": operator.figures(c.records, len(c.zone.rejected), self._cfg)}
         return self._figures_cache
 
     def _begin_stop(self) -> None:

@@ -110,14 +110,14 @@ class TwinRun:
 
     def _map_due(self) -> None:
         # Not by count: a track counted as it left is taken back where a later one proves it of the same cutting.
-        if self.world is not None and not self._mapped.issuperset(self.cycle.left_xy):
+        if self.world is not None and not self._mapped.issuperset(self.cycle.zone.left_xy):
             self._map_left()
 
     def _map_left(self) -> None:
         """Tracks that just left the pick zone untaken, to the true cutting at their place (the world still has
         it: the belt's end is further on)."""
         c = self.cycle
-        for ident, xy in c.left_xy.items():
+        for ident, xy in c.zone.left_xy.items():
             if ident in self._mapped:
                 continue
             self._mapped.add(ident)
@@ -125,7 +125,8 @@ class TwinRun:
             near = [(float(np.hypot(*(p.petiole(bh)[:2] - np.array(xy)))), p.ident) for p in self.world.on_belt]
             d, true = min(near, default=(math.inf, -1))
             if d <= 0.015 and true not in self.fates:
-                fate = ("rejected", c.rejected[ident]) if ident in c.rejected else ("refused", c.left[ident])
+                z = c.zone
+                fate = ("rejected", z.rejected[ident]) if ident in z.rejected else ("refused", z.left[ident])
                 self.fates[true] = fate
 
     def handled(self) -> int:
@@ -151,8 +152,8 @@ class TwinRun:
     def report(self) -> dict:
         t_end = self.plant.world_time()
         rep = report.figures(self.cycle.records, self.plant.results, self.cfg, t_end, self.plant.passed(t_end),
-                             self.cycle.left, self.cycle.rejected)
-        rep["belt_stops"] = self.cycle.belt_stops
+                             self.cycle.zone.left, self.cycle.zone.rejected)
+        rep["belt_stops"] = self.cycle.valve.stops
         rep["fault"] = self.cycle.fault  # the cause the run ended on, or None
         if self.world is not None:
             planted = {r["ident"] for r in self.plant.results}

@@ -40,6 +40,7 @@ class WorldConfig:
     feed_x: float = -0.30  # where the feeder lays them (base x of the petiole), upstream of the camera's view
     belt_y: float = 0.32
     disordered: bool = False
+    # The jaws as they are (the twin's truth, beside the cell's own assumption of them, [gripper]):
     jaw_margin: float = 0.003  # m, each side of the stem
     jaw_half_length: float = 0.008  # m, along the stem
     jaw_yaw_tolerance: float = math.radians(20)

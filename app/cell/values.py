@@ -1,0 +1,120 @@
+"""The cycle's value types, which the cycle, the target choice, the transfer, grading and the report share: its
+configuration ([motion], [gripper]) and the record of one cutting."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from app.config import CellConfig, ConfigError
+from app.planning import planner
+from app.planning.planner import CellPlanner
+
+
+@dataclass(frozen=True)
+class GripperConfig:
+    """The jaws as the cell assumes them ([gripper]): where along and across the stem, and how far turned, they
+    still take a cutting at the petiole. The twin keeps its own truth of the jaws beside it (app.sim.world)."""
+
+    margin: float = 0.003  # m each side of the stem: opening 12.5 mm less a 6.4 mm stem, halved, less play
+    half_length: float = 0.008  # m along the stem either side of the jaws' centre (MHZ2-16 jaws, 16 mm)
+    yaw_tolerance: float = math.radians(20)  # rad of turn between the jaws and the stem they still close on
+
+    @classmethod
+    def from_config(cls, cfg: CellConfig) -> GripperConfig:
+        if "gripper" not in cfg.tables:
+            return cls()
+        r = cfg.section("gripper")
+        kw: dict = {}
+        for key in ("margin", "half_length"):
+            if r.has(key):
+                kw[key] = r.number(key, positive=True)
+        if r.has("yaw_tolerance_deg"):
+            deg = r.number("yaw_tolerance_deg", positive=True)
+            if deg >= 90:
+                raise ConfigError(cfg.path, "gripper.yaw_tolerance_deg", "degrees below 90", deg)
+            kw["yaw_tolerance"] = math.radians(deg)
+        return cls(**kw)
+
+
+@dataclass(frozen=True)
+class CycleConfig:
+    # The via points, m: above the belt after the grasp and above the target before it (lift), above the insertion
+    # pose along the stem (approach: the cut end clears the medium) and back along it after the release (retract).
+    # The spline through them rises about twice as high between them (app.planning.topp); within 70 % of these
+    # heights of either end it keeps within 2 mm of the straight line along the via point's axis.
+    lift: float = 0.025
+    approach: float = 0.025
+    retract: float = 0.025
+    close_s: float = 0.10  # pneumatic actuation times
+    open_s: float = 0.08
+    push_s: float = 0.15
+    method: CellPlanner = CellPlanner.TOPP
+    max_sigma: float = 0.002  # m: a target whose predicted position is less certain is refused
+    max_yaw_sigma: float = math.radians(3)  # the jaws tolerate a turn of 20°; the yaw must be far surer
+    # m: the petiole → cut end length sets the depth one for one (25–30 mm allowed around 27.5): a target whose
+    # length is less certain waits for more frames (the belt holds it), and rides off if they never make it so
+    max_length_sigma: float = 0.0005
+    yaw_replan: float = math.radians(5)  # a precomputed plan whose target's yaw has since moved this far is redone
+    plan_compute_s: float = 0.05  # s a choice and its plan take on the target device, when made at the start
+    # s a bend's search (topp.bend) may take on the target device: searched only where the belt's valve has nothing
+    # due sooner, for the cycle's step that switches it waits on the search
+    bend_s: float = 0.3
+    intercept_iterations: int = 3
+    retries: int = 1  # a cutting the jaws closed beside is gone for again this often, while it is a target
+    # s the belt stands for a cutting in the pick zone that is no target yet (a miss being found again, a track
+    # still uncertain) before it runs on and lets that cutting go
+    hold_s: float = 2.0
+    # Where the belt holds a target the arm cannot be at in time: this share of the pick zone's length from its
+    # upstream end (in the middle the camera sees it best and the arm reaches it soonest).
+    hold_at: float = 0.5
+
+    @classmethod
+    def from_config(cls, cfg: CellConfig) -> CycleConfig:
+        """The [motion] table of the cell configuration (the planner, the via points' heights, the valves'
+        actuation times, retries); the defaults where it has none."""
+        if "motion" not in cfg.tables:
+            return cls()
+        r = cfg.section("motion")
+        method = r.string("planner") if r.has("planner") else cls.method
+        if method not in planner.CELL_PLANNERS:
+            raise ConfigError(cfg.path, "motion.planner", f"one of {', '.join(planner.CELL_PLANNERS)}", method)
+        method = CellPlanner(method)
+        kw: dict = {"method": method}
+        for key in ("lift", "approach", "retract", "close_s", "open_s", "push_s", "hold_s"):
+            if r.has(key):
+                kw[key] = r.number(key, positive=True)
+        if r.has("retries"):
+            kw["retries"] = r.integer("retries", minimum=0)
+        if r.has("hold_at"):
+            kw["hold_at"] = r.number("hold_at", nonneg=True)
+            if kw["hold_at"] > 1:
+                raise ConfigError(cfg.path, "motion.hold_at", "a share of the pick zone, 0 to 1", kw["hold_at"])
+        return cls(**kw)
+
+
+@dataclass
+class CuttingRecord:
+    track: int
+    cell: int | None
+    t_start: float
+    t_grasp: float = math.nan
+    t_insert: float = math.nan
+    t_end: float = math.nan
+    target_xyz: list[float] = field(default_factory=list)
+    grasp_tool_xyz: list[float] = field(default_factory=list)
+    insert_tool_xyz: list[float] = field(default_factory=list)
+    stem_length: float = math.nan
+    stem_length_sigma: float = math.nan  # its 1-σ as measured when chosen (m)
+    outcome: str = ""
+    plan_s: list[float] = field(default_factory=list)
+    inclination: float = math.nan  # rad, as planned for the cell
+    turn: float = math.nan  # rad, of the insertion about the vertical (layout.insertion_pose)
+    rank_s: float = math.nan  # s computing the transfer's candidates, while the arm went for the cutting
+    tracks_stamp: float = math.nan  # stamp of the newest frame in the tracks when the jaws closed
+    retry: bool = False  # missed, and to be gone for again (its track disturbed, a target once more)
+    fault: str = ""  # the fault that ended the cycle while this cutting was in hand
+    # s: per leg (approach, transfer) the longer of the joints' rest-to-rest time and the TCP's straight line at
+    # its speed limit, plus the valves' times; lower_bound_joint_s counts the joints alone
+    lower_bound_s: float = math.nan
+    lower_bound_joint_s: float = math.nan
