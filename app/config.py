@@ -5,15 +5,19 @@ A bad file fails at start with the file, the key and what was expected (ConfigEr
 
 from __future__ import annotations
 
+import dataclasses
+import enum
 import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from app.errors import CellError
+
+T = TypeVar("T")
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -205,15 +209,6 @@ def _arm(r: Reader) -> ArmConfig:
 
 # Keys the cell reads that the shipped file leaves out (commented there): the rest of the schema is the
 # shipped file itself, so a key it does not name, a typo among them, is refused rather than ignored.
-OPTIONAL_KEYS = {
-    "bus": ("emcy_warnings",),
-    "control": ("host_timeout",),
-    "bus.drives": ("eds",),
-    "camera": ("calibration", "handeye", "registration"),
-    "service": ("weights", "socket_group"),
-    "motion": ("lift", "approach", "retract", "close_s", "open_s", "push_s", "retries", "hold_at", "hold_s"),
-    "panel": ("enabled", "listen", "port", "password_hash", "camera_fps"),
-}
 
 
 def _schema(table: dict[str, Any], prefix: str = "") -> dict[str, set[str]]:
@@ -233,9 +228,11 @@ def known_keys() -> dict[str, set[str]]:
     global _KNOWN
     if _KNOWN is None:
         known = _schema(tomllib.loads(DEFAULT_PATH.read_text(encoding="utf-8")))
-        for t, keys in OPTIONAL_KEYS.items():
-            known.setdefault(t, set()).update(keys)
-            known[""].add(t.split(".")[0])
+        for table, specs in SECTIONS.items():
+            for spec in specs:
+                for t, keys in declared_keys(_class(spec), table).items():
+                    known.setdefault(t, set()).update(keys)
+                    known[""].add(t.split(".")[0])
         _KNOWN = known
     return _KNOWN
 
@@ -326,3 +323,80 @@ def load(path: Path | str | None = None, strict: bool = True) -> CellConfig:
     except RecursionError:
         raise ConfigError(p, "<file>", "TOML nested no deeper than a cell configuration is") from None
     return parse(table, p, strict)
+
+
+# ---- sections read from dataclasses ---------------------------------------------------------------------------
+
+def toml(key: str | None = None, table: str | None = None, **checks: Any) -> dict[str, Any]:
+    """A section dataclass's field metadata: read from `key` (the field's own name by default) of its section's table
+    (or of `table`). checks: positive, nonneg, minimum (integers), share (0 to 1), deg (degrees in the file, radians
+    in the field), below (a number it must stay under), choices (the strings it may be; the field's enum)."""
+    return {"toml": (key, table, checks)}
+
+
+# The tables read from dataclasses: the known keys of a table are the shipped file's and its dataclasses' toml()
+# fields (an optional key the shipped file leaves out is known by its field, not by a list kept by hand).
+SECTIONS: dict[str, tuple[str, ...]] = {
+    "motion": ("app.cell.values:CycleConfig",),
+    "gripper": ("app.cell.values:GripperConfig",),
+    "control": ("app.control.settings:ControlSettings",),
+    "bus": ("app.control.settings:BusSettings",),
+    "service": ("app.service.settings:ServiceSettings",),
+    "panel": ("app.panel.settings:PanelSettings",),
+}
+
+
+def _class(spec: str) -> type:
+    import importlib
+
+    module, name = spec.split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def declared_keys(cls: type, table: str) -> dict[str, set[str]]:
+    """Per table (dotted), the keys cls's toml() fields read; `table` is cls's own."""
+    out: dict[str, set[str]] = {}
+    for f in dataclasses.fields(cls):
+        if "toml" in f.metadata:
+            key, other, _ = f.metadata["toml"]
+            out.setdefault(other or table, set()).add(key or f.name)
+    return out
+
+
+def read_section(cls: type[T], cfg: CellConfig, table: str) -> T:
+    """cls from [table]: each toml() field from its key where the table has it, else the field's default; read as
+    the default's type says (true/false, an integer, a number, a string of the choices, an enum of them)."""
+    if table not in cfg.tables:
+        return cls()
+    r = cfg.section(table)
+    kw: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if "toml" not in f.metadata:
+            continue
+        key, _, checks = f.metadata["toml"]
+        key = key or f.name
+        if not r.has(key):
+            continue
+        kw[f.name] = _read_value(r, key, f.default, checks)
+    return cls(**kw)
+
+
+def _read_value(r: Reader, key: str, default: Any, checks: dict[str, Any]) -> Any:
+    full = f"{r.prefix}{key}"
+    if isinstance(default, bool):
+        return r.boolean(key)
+    if isinstance(default, enum.Enum) or "choices" in checks:
+        choices = checks.get("choices") or tuple(m.value for m in type(default))
+        v = r.string(key)
+        if v not in choices:
+            raise ConfigError(r.path, full, f"one of {', '.join(choices)}", v)
+        return type(default)(v) if isinstance(default, enum.Enum) else v
+    if isinstance(default, int):
+        return r.integer(key, minimum=checks.get("minimum", 1))
+    v = r.number(key, positive=checks.get("positive", False), nonneg=checks.get("nonneg", False) or
+                 checks.get("share", False))
+    if checks.get("share") and v > 1:
+        raise ConfigError(r.path, full, checks.get("what", "a share, 0 to 1"), v)
+    if "below" in checks and v >= checks["below"]:
+        raise ConfigError(r.path, full, f"below {checks['below']:g}", v)
+    return math.radians(v) if checks.get("deg") else v

@@ -48,3 +48,27 @@ def test_the_cycles_timings_and_retries_are_read_from_motion():
     t["motion"]["retries"] = -1
     with pytest.raises(config.ConfigError, match="motion.retries"):
         CycleConfig.from_config(config.parse(t, "cell.toml"))
+
+
+def test_a_sections_keys_types_and_defaults_come_from_its_dataclass():
+    from app.cell.values import GripperConfig
+
+    t = _with(("gripper",), "yaw_tolerance_deg", 95.0)
+    with pytest.raises(config.ConfigError, match=r"gripper\.yaw_tolerance_deg.*below 90"):
+        GripperConfig.from_config(config.parse(t, "cell.toml"))
+    t["gripper"]["yaw_tolerance_deg"] = "wide"
+    with pytest.raises(config.ConfigError, match="positive number"):
+        GripperConfig.from_config(config.parse(t, "cell.toml"))
+    del t["gripper"]  # no [gripper] at all: the dataclass's defaults
+    assert GripperConfig.from_config(config.parse(t, "cell.toml")) == GripperConfig()
+    t = _with(("motion",), "planner", "fastest")
+    with pytest.raises(config.ConfigError, match="motion.planner.*one of"):
+        CycleConfig.from_config(config.parse(t, "cell.toml"))
+    # An optional key the shipped file leaves out is known by its field.
+    t = _with(("panel",), "camera_fps", 2.0)
+    config.parse(t, "cell.toml")
+    known = config.known_keys()
+    for table, specs in config.SECTIONS.items():
+        for spec in specs:
+            for t_name, keys in config.declared_keys(config._class(spec), table).items():
+                assert keys <= known[t_name], (spec, keys - known[t_name])

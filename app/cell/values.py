@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from app.config import CellConfig, ConfigError
+from app.config import CellConfig, read_section, toml
 from app.planning import planner
 from app.planning.planner import CellPlanner
 
@@ -16,25 +16,17 @@ class GripperConfig:
     """The jaws as the cell assumes them ([gripper]): where along and across the stem, and how far turned, they
     still take a cutting at the petiole. The twin keeps its own truth of the jaws beside it (app.sim.world)."""
 
-    margin: float = 0.003  # m each side of the stem: opening 12.5 mm less a 6.4 mm stem, halved, less play
-    half_length: float = 0.008  # m along the stem either side of the jaws' centre (MHZ2-16 jaws, 16 mm)
-    yaw_tolerance: float = math.radians(20)  # rad of turn between the jaws and the stem they still close on
+    # m each side of the stem: opening 12.5 mm less a 6.4 mm stem, halved, less play
+    margin: float = field(default=0.003, metadata=toml(positive=True))
+    # m along the stem either side of the jaws' centre (MHZ2-16 jaws, 16 mm)
+    half_length: float = field(default=0.008, metadata=toml(positive=True))
+    # rad of turn between the jaws and the stem they still close on
+    yaw_tolerance: float = field(default=math.radians(20),
+                                 metadata=toml("yaw_tolerance_deg", positive=True, deg=True, below=90))
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> GripperConfig:
-        if "gripper" not in cfg.tables:
-            return cls()
-        r = cfg.section("gripper")
-        kw: dict = {}
-        for key in ("margin", "half_length"):
-            if r.has(key):
-                kw[key] = r.number(key, positive=True)
-        if r.has("yaw_tolerance_deg"):
-            deg = r.number("yaw_tolerance_deg", positive=True)
-            if deg >= 90:
-                raise ConfigError(cfg.path, "gripper.yaw_tolerance_deg", "degrees below 90", deg)
-            kw["yaw_tolerance"] = math.radians(deg)
-        return cls(**kw)
+        return read_section(cls, cfg, "gripper")
 
 
 @dataclass(frozen=True)
@@ -43,13 +35,13 @@ class CycleConfig:
     # pose along the stem (approach: the cut end clears the medium) and back along it after the release (retract).
     # The spline through them rises about twice as high between them (app.planning.topp); within 70 % of these
     # heights of either end it keeps within 2 mm of the straight line along the via point's axis.
-    lift: float = 0.025
-    approach: float = 0.025
-    retract: float = 0.025
-    close_s: float = 0.10  # pneumatic actuation times
-    open_s: float = 0.08
-    push_s: float = 0.15
-    method: CellPlanner = CellPlanner.TOPP
+    lift: float = field(default=0.025, metadata=toml(positive=True))
+    approach: float = field(default=0.025, metadata=toml(positive=True))
+    retract: float = field(default=0.025, metadata=toml(positive=True))
+    close_s: float = field(default=0.10, metadata=toml(positive=True))  # pneumatic actuation times
+    open_s: float = field(default=0.08, metadata=toml(positive=True))
+    push_s: float = field(default=0.15, metadata=toml(positive=True))
+    method: CellPlanner = field(default=CellPlanner.TOPP, metadata=toml("planner", choices=planner.CELL_PLANNERS))
     max_sigma: float = 0.002  # m: a target whose predicted position is less certain is refused
     max_yaw_sigma: float = math.radians(3)  # the jaws tolerate a turn of 20°; the yaw must be far surer
     # m: the petiole → cut end length sets the depth one for one (25–30 mm allowed around 27.5): a target whose
@@ -61,36 +53,20 @@ class CycleConfig:
     # due sooner, for the cycle's step that switches it waits on the search
     bend_s: float = 0.3
     intercept_iterations: int = 3
-    retries: int = 1  # a cutting the jaws closed beside is gone for again this often, while it is a target
+    # a cutting the jaws closed beside is gone for again this often, while it is a target
+    retries: int = field(default=1, metadata=toml(minimum=0))
     # s the belt stands for a cutting in the pick zone that is no target yet (a miss being found again, a track
     # still uncertain) before it runs on and lets that cutting go
-    hold_s: float = 2.0
+    hold_s: float = field(default=2.0, metadata=toml(positive=True))
     # Where the belt holds a target the arm cannot be at in time: this share of the pick zone's length from its
     # upstream end (in the middle the camera sees it best and the arm reaches it soonest).
-    hold_at: float = 0.5
+    hold_at: float = field(default=0.5, metadata=toml(share=True, what="a share of the pick zone, 0 to 1"))
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> CycleConfig:
         """The [motion] table of the cell configuration (the planner, the via points' heights, the valves'
-        actuation times, retries); the defaults where it has none."""
-        if "motion" not in cfg.tables:
-            return cls()
-        r = cfg.section("motion")
-        method = r.string("planner") if r.has("planner") else cls.method
-        if method not in planner.CELL_PLANNERS:
-            raise ConfigError(cfg.path, "motion.planner", f"one of {', '.join(planner.CELL_PLANNERS)}", method)
-        method = CellPlanner(method)
-        kw: dict = {"method": method}
-        for key in ("lift", "approach", "retract", "close_s", "open_s", "push_s", "hold_s"):
-            if r.has(key):
-                kw[key] = r.number(key, positive=True)
-        if r.has("retries"):
-            kw["retries"] = r.integer("retries", minimum=0)
-        if r.has("hold_at"):
-            kw["hold_at"] = r.number("hold_at", nonneg=True)
-            if kw["hold_at"] > 1:
-                raise ConfigError(cfg.path, "motion.hold_at", "a share of the pick zone, 0 to 1", kw["hold_at"])
-        return cls(**kw)
+        actuation times, retries, the belt's hold); the defaults where it has none."""
+        return read_section(cls, cfg, "motion")
 
 
 @dataclass

@@ -6,11 +6,11 @@ A bad section fails at start with the file and the key (app.config.ConfigError),
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from app.config import CellConfig, ConfigError, Reader
+from app.config import CellConfig, ConfigError, Reader, toml
 
 SYNC_SOURCES = ("auto", "loop", "periodic")
 RT_CORES = ("auto", "c", "python")
@@ -80,8 +80,10 @@ class BusSettings:
     boot_timeout: float
     nodes: tuple[int, ...]  # drive of joint 1..6
     scale: JointScale
-    eds: tuple[str, ...] | None  # one EDS per drive, checked against what we configure
-    emcy_warnings: tuple[int, ...] = ()  # EMCY codes that are warnings (logged, not latched) with register 0
+    # one EDS per drive, checked against what we configure
+    eds: tuple[str, ...] | None = field(metadata=toml(table="bus.drives"))
+    # EMCY codes that are warnings (logged, not latched) with register 0
+    emcy_warnings: tuple[int, ...] = field(default=(), metadata=toml())
 
 
 @dataclass(frozen=True)
@@ -129,7 +131,8 @@ class ControlSettings:
     realtime_priority: int  # SCHED_FIFO priority of the control thread; 0 = leave the scheduler alone
     gil_switch_interval: float  # s: sys.setswitchinterval for the whole process while the loop runs
     rt_core: str = "auto"  # the setpoint stream: "c" (app.control.rtcore), "python" (app.control.loop), "auto"
-    host_timeout: float = HOST_TIMEOUT  # s: the longest the cell may go without calling in, once it has
+    # s: the longest the cell may go without calling in, once it has
+    host_timeout: float = field(default=HOST_TIMEOUT, metadata=toml(positive=True))
 
     @property
     def period(self) -> float:

@@ -8,20 +8,22 @@ against `password_hash` (python -m app panel hash-password), so such an address 
 from __future__ import annotations
 
 import ipaddress
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-from app.config import CellConfig, ConfigError
+from app.config import CellConfig, ConfigError, toml
 
 DEFAULT_PORT = 8080
 
 
 @dataclass(frozen=True)
 class PanelSettings:
-    enabled: bool = True
-    listen: str = "127.0.0.1"
-    port: int = DEFAULT_PORT  # 0 (serve --panel-port 0 only): any free port; the log says which
-    password_hash: str = ""  # "scrypt$n$r$p$salt$hash" (app.panel.auth.hash_password); "" : none
-    camera_fps: float = 3.0  # frames a second the live view sends to each viewer
+    enabled: bool = field(default=True, metadata=toml())
+    listen: str = field(default="127.0.0.1", metadata=toml())
+    # 0 (serve --panel-port 0 only): any free port; the log says which
+    port: int = field(default=DEFAULT_PORT, metadata=toml())
+    # "scrypt$n$r$p$salt$hash" (app.panel.auth.hash_password); "" : none
+    password_hash: str = field(default="", metadata=toml())
+    camera_fps: float = field(default=3.0, metadata=toml())  # frames a second the live view sends to each viewer
     session_s: float = 8 * 3600.0  # a login lasts a shift
 
     @property

@@ -4,21 +4,16 @@ the way the service will read them at start. Exit 0 when usable, 2 with the firs
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
 from app import calibration, config
 from app.cell.grading import GradingConfig
-from app.cell.values import CycleConfig
+from app.cell.values import CycleConfig, GripperConfig
 from app.control import rtcore
 from app.control.settings import ControlSettings
 from app.panel import settings as panel_settings
 from app.record.recorder import RecordingSettings
 from app.service import settings as service_settings
-
-# Sections some part of the cell reads; another one is most likely a typo and is named on stderr.
-KNOWN_SECTIONS = ("arm", "tool", "layout", "insertion", "motion", "grading", "bus", "valves", "control", "service",
-                  "camera", "recording", "panel")
 
 
 def check(path: Path | str) -> str:
@@ -27,6 +22,7 @@ def check(path: Path | str) -> str:
     control = ControlSettings.from_config(cfg)  # bus, valves, control
     svc = service_settings.from_config(cfg)  # service, camera
     cycle = CycleConfig.from_config(cfg)  # motion
+    GripperConfig.from_config(cfg)  # gripper
     GradingConfig.from_config(cfg)  # grading
     RecordingSettings.from_config(cfg)  # recording
     panel = panel_settings.from_config(cfg)  # panel
@@ -35,9 +31,6 @@ def check(path: Path | str) -> str:
     he = calibration.load_handeye(svc.handeye)
     _weights(cfg.path, svc.weights)
     built = _builds(cfg, control, he.T_base_camera)
-    for name in cfg.tables:
-        if name not in KNOWN_SECTIONS:
-            print(f"{path}: section [{name}] is read by no part of the cell (a typo?)", file=sys.stderr)
     b = control.bus
     return (f"{path}: ok: mode {svc.mode}; planner {cycle.method}; bus {b.interface} {b.channel} at {b.bitrate} bit/s, "
             f"SYNC {b.period * 1e3:g} ms; stream {stream}; valves {control.valves.backend}; socket {svc.socket}; "

@@ -3,11 +3,11 @@ its state. Relative paths are relative to the configuration file's folder."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from app import calibration
-from app.config import CellConfig, ConfigError, Reader
+from app.config import CellConfig, ConfigError, Reader, toml
 from app.perception.letmc520 import DEFAULT_REGISTRATION, CameraSettings
 
 MODES = ("sim", "hardware")
@@ -17,15 +17,15 @@ MODES = ("sim", "hardware")
 class ServiceSettings:
     mode: str  # "sim": the twin; "hardware": the LeTMC-520 and the drives on [bus]
     socket: Path  # the operator's control socket
-    socket_group: str  # group allowed to command the cell ("" leaves the process's own)
+    socket_group: str = field(metadata=toml())  # group allowed to command the cell ("" leaves the process's own)
     data_dir: Path  # tray book
     recording_dir: Path
     stop_timeout: float  # s a stop may take before the current cutting is aborted
-    camera_calibration: Path
-    handeye: Path
-    registration: Path  # depth camera and its place against the colour camera
+    camera_calibration: Path = field(metadata=toml("calibration", table="camera"))
+    handeye: Path = field(metadata=toml(table="camera"))
+    registration: Path = field(metadata=toml(table="camera"))  # depth camera and its place against the colour camera
     camera: CameraSettings
-    weights: Path | None  # detector weights; None: the shipped models/weights/detector.pt
+    weights: Path | None = field(metadata=toml())  # detector weights; None: the shipped models/weights/detector.pt
     detector_threads: int  # CPU threads of the detector: the rest stay free for the control loop
 
 
