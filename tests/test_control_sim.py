@@ -13,6 +13,8 @@ import canopen
 import numpy as np
 import pytest
 
+from app.bench import catalogue as faults
+from app.bench.rig import control_on_sim
 from app.control import cia402
 from app.control.cia402 import State
 from app.control.clock import MonotonicClock
@@ -23,8 +25,7 @@ from app.control.supervisor import FaultKind
 from app.control.valves import CanIoValves, ValveOutputs
 from app.kinematics.model import ArmModel
 from app.planning import moves, planner
-from app.sim import faults
-from app.sim.drives import SimulatedDrives, control_on_sim, drive_od
+from app.sim.drives import SimulatedDrives, drive_od
 from app.sim.plant import THREADED_FOLLOWING_ERROR
 
 

@@ -11,6 +11,8 @@ import time
 import numpy as np
 import pytest
 
+from app.bench import catalogue as faults
+from app.bench.rig import control_on_sim
 from app.control import rtcore
 from app.control.clock import MonotonicClock
 from app.control.loop import ControlError, Mode
@@ -19,8 +21,7 @@ from app.control.stream import open_stream
 from app.control.supervisor import FaultKind
 from app.kinematics.model import ArmModel
 from app.planning import moves, planner
-from app.sim import faults
-from app.sim.drives import DrivesProcess, control_on_sim
+from app.sim.drives import DrivesProcess
 
 pytestmark = pytest.mark.usefixtures("core_built")
 

@@ -20,6 +20,8 @@ import numpy as np
 import pytest
 
 from app import config
+from app.bench import catalogue as faults
+from app.bench.rig import control_on_sim
 from app.cell.assembly import Cell
 from app.cell.schedule import RealTime
 from app.config import tomllib
@@ -31,9 +33,8 @@ from app.control.settings import ControlSettings
 from app.control.stream import open_stream
 from app.control.supervisor import FaultKind
 from app.control.valves import ValveOutputs
-from app.sim import faults
 from app.sim.cell import shipped_calibration, twin_parts
-from app.sim.drives import DrivesProcess, control_on_sim
+from app.sim.drives import DrivesProcess
 from app.sim.plant import SimConfig, TwinPlant
 
 STREAMS = ["c", "python"]

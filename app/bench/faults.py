@@ -1,4 +1,4 @@
-"""python -m app bench faults: every fault kind of the twin's catalogue (app.sim.faults) injected during a
+"""python -m app bench faults: every fault kind of the twin's catalogue (app.bench.catalogue) injected during a
 motion of the real control loop on the simulated drives, and how the arm stopped.
 
 By default in lockstep (--clock lockstep): simulated time, each control cycle followed by the drives' answer,
@@ -15,10 +15,10 @@ import json
 import logging
 
 from app import config
+from app.bench.catalogue import KINDS, run_kind, within_targets
+from app.bench.rig import control_on_sim
 from app.control.loop import Mode
 from app.control.settings import ControlSettings
-from app.sim.drives import control_on_sim
-from app.sim.faults import KINDS, run_kind, within_targets
 
 
 def main(argv: list[str], config_path: str | None = None) -> int:

@@ -10,6 +10,7 @@ import statistics
 import numpy as np
 
 from app import config
+from app.cell import report
 from app.sim import cell
 from app.sim.plant import world_config
 from app.sim.world import World
@@ -36,7 +37,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
         w.advance(args.seconds)
         shares.append((w.fed, len(w.unfit), w.lays))
     laid, unfit, lays = (sum(r[k] for r in shares) for k in range(3))
-    f = cell.feed_figures(laid, unfit, lays, sc.feed_gap, cfg.belt.speed)
+    f = report.feed_figures(laid, unfit, lays, sc.feed_gap, cfg.belt.speed)
     f["unfit_share"] = unfit / laid if laid else None
     f["unfit_share_min"] = min(u / n for n, u, _ in shares)
     f["unfit_share_max"] = max(u / n for n, u, _ in shares)

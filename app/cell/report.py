@@ -137,3 +137,50 @@ def figures(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, 
                               "sigma": 1000 * float(np.std(cell_err)) if cell_err else math.nan},
     }
     return out
+
+
+def feed_figures(laid: int, unfit: int, lays: int, gap: tuple[float, float], speed: float) -> dict:
+    """What the twin's feeder supplied: cuttings laid, unfit (its truth: laid so, or touching another as laid) and
+    the times it laid (a crossed pair is two cuttings at once); the belt's seconds at full speed per lay (the mean
+    gap over its speed) and per fit cutting: in the long run no cell on this feed sticks fit cuttings faster, since
+    the feeder lays nothing while the belt stands. A belt that never runs (speed 0: a person lays each cutting in
+    the pick zone) has neither (None)."""
+    if speed <= 0:
+        return {"laid": laid, "unfit": unfit, "lays": lays, "lay_s": None, "fit_s": None}
+    lay_s = 0.5 * (gap[0] + gap[1]) / speed
+    fit = laid - unfit
+    return {"laid": laid, "unfit": unfit, "lays": lays, "lay_s": lay_s,
+            "fit_s": lay_s * lays / fit if fit > 0 else math.inf}
+
+
+# The twin's kinds of unfit cutting, per reason grading gives (app.cell.grading.REASONS).
+KIND_OF = {"too short": "short", "too long": "long", "bent": "broken", "no cut end": "broken", "crossed": "crossed",
+           "faint": "faint"}
+
+
+def grading_figures(unfit: dict[int, str], planted: set[int], fell: set[int],
+                    fates: dict[int, tuple[str, str]]) -> dict:
+    """Grading against the twin's truth, over the cuttings whose trip ended (stuck, or ridden off the belt):
+    precision (of those rejected, the share unfit) and recall (of those unfit, the share rejected), overall and per
+    kind of unfit (a rejection counts for a kind where its reason names that kind). An unfit cutting that rode off
+    with nothing said of it counts against recall; `unaccounted` counts the cuttings that did (no track of the cell
+    left the zone at their place)."""
+    known = planted | fell
+    bad = {i for i in known if i in unfit}
+    rejected = {i: KIND_OF.get(why, why) for i, (what, why) in fates.items() if what == "rejected" and i in known}
+
+    def share(num: int, den: int) -> float | None:
+        return num / den if den else None
+
+    out = {"judged": len(known), "unfit": len(bad), "rejected": len(rejected),
+           "precision": share(sum(i in unfit for i in rejected), len(rejected)),
+           "recall": share(sum(i in rejected for i in bad), len(bad)),
+           "unfit_stuck": sorted(unfit[i] for i in bad & planted),
+           "unaccounted": sorted(unfit.get(i, "fit") for i in fell - set(fates)), "by_kind": {}}
+    for kind in sorted(set(unfit[i] for i in bad) | set(rejected.values())):
+        said = [i for i, k in rejected.items() if k == kind]
+        are = [i for i in bad if unfit[i] == kind]
+        out["by_kind"][kind] = {"unfit": len(are), "rejected": len(said),
+                                "precision": share(sum(unfit.get(i) == kind for i in said), len(said)),
+                                "recall": share(sum(rejected.get(i) == kind for i in are), len(are))}
+    return out

@@ -1,5 +1,6 @@
 """Simulated servo drives (CiA 402, cyclic synchronous position) and a valve I/O node (CiA 401), speaking real
-CANopen frames, with faults to inject; and the rig of the real control stack on them.
+CANopen frames, with faults to inject: the plant's drives, in the cell's process or one of their own (the rig of
+the real control stack on them is app.bench.rig's).
 
 Each node is a `canopen` LocalNode for what the library does well on the slave side (object dictionary
 store, SDO server, NMT state, heartbeat producer on its own timer); what a device adds is in
@@ -21,10 +22,8 @@ import multiprocessing
 import queue
 import socket
 import threading
-import time
 from collections import deque
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 
 import can
 import canopen
@@ -32,10 +31,8 @@ import numpy as np
 
 from app.control.clock import Clock, ManualClock, MonotonicClock
 from app.control.fdbus import FdBus, pair
-from app.control.loop import Status, realtime
-from app.control.master import Master
+from app.control.loop import realtime
 from app.control.settings import ControlSettings
-from app.control.stream import SetpointStream, open_stream
 from app.sim import child
 from app.sim.nodes import EMCY_HEARTBEAT, SYNC_WATCHDOG, SimDrive, SimIoNode, SimNode
 from app.sim.od import drive_od
@@ -43,7 +40,7 @@ from app.sim.wire import MasterFdWire, NodeFdWire
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SYNC_WATCHDOG", "SimRig", "SimulatedDrives", "control_on_sim", "drive_od"]
+__all__ = ["SYNC_WATCHDOG", "DrivesProcess", "SimulatedDrives", "drive_od", "pumped"]
 
 class SimulatedDrives:
     """Six simulated drives and the I/O node on a fresh socket pair, run by one thread.
@@ -255,91 +252,6 @@ class SimulatedDrives:
             if self.io is not None:
                 self.io.estop_pressed = False
         self._do(undo)
-
-
-@dataclass
-class SimRig:
-    """The real control stack on simulated drives: what tests, benchmarks and the sim cell compose.
-
-    In real time the loop and the drives run on their threads. In lockstep (a ManualClock) nothing runs by
-    itself: each step() is one control cycle, the drives' answer to it, and one period of time, so runs are
-    deterministic and faster than real time. advance() and wait_for() work in both.
-    """
-
-    settings: ControlSettings
-    sim: SimulatedDrives
-    master: Master
-    loop: SetpointStream
-    clock: Clock
-    lockstep: bool
-
-    def stall_master(self, seconds: float) -> None:
-        """Every cycle's frames leave `seconds` late: the stream itself stalled."""
-        inject = getattr(self.loop, "inject_stall", None)
-        if inject is not None:
-            inject(seconds)
-        else:
-            self.sim.stall_master(seconds)
-
-    def heal(self) -> None:
-        self.sim.heal()
-        inject = getattr(self.loop, "inject_stall", None)
-        if inject is not None:
-            inject(0.0)
-
-    def step(self, cycles: int = 1) -> None:
-        period = self.loop.period_ns
-        for _ in range(cycles):
-            self.loop.step()
-            self.sim.step()
-            self.clock.advance(period)
-
-    def advance(self, seconds: float) -> None:
-        """Let `seconds` of cell time pass."""
-        if self.lockstep:
-            self.step(max(1, round(seconds / self.settings.period)))
-        else:
-            time.sleep(seconds)
-
-    def wait_for(self, predicate: Callable[[Status], bool], timeout: float) -> Status:
-        """The first status for which predicate holds, within `timeout` s of cell time (TimeoutError)."""
-        if not self.lockstep:
-            return self.loop.wait_for(predicate, timeout)
-        for _ in range(max(1, round(timeout / self.settings.period))):
-            if predicate(self.loop.status):
-                return self.loop.status
-            self.step()
-        st = self.loop.status
-        if predicate(st):
-            return st
-        raise TimeoutError(f"control: still {st.mode.value} after {timeout} s (fault: {st.fault})")
-
-    def close(self) -> None:
-        self.loop.close()
-        self.sim.close()
-
-
-def control_on_sim(settings: ControlSettings, q0: np.ndarray, lockstep: bool = False, lag: float = 0.002,
-                   sync_watchdog: float = SYNC_WATCHDOG) -> SimRig:
-    """Simulated drives at q0 (rad), the master booted on them, the stream [control] rt_core chooses ready
-    (drives disabled): started on its thread in real time, or in lockstep on a ManualClock, driven by
-    SimRig.step()."""
-    if settings.valves.backend != "canopen":
-        raise ValueError("the simulated cell has its valves on a CiA 401 node: valves.backend = \"canopen\"")
-    clock: Clock = ManualClock(1_000_000_000) if lockstep else MonotonicClock()
-    sim = SimulatedDrives(settings, q0, clock, lag=lag, realtime_priority=0 if lockstep else
-                          settings.realtime_priority, sync_watchdog=sync_watchdog)
-    try:
-        if not lockstep:
-            sim.start()
-        booting = (lambda: pumped(sim, clock)) if lockstep else contextlib.nullcontext
-        master, loop = open_stream(settings, sim.master_bus, clock, booting)
-        if not lockstep:
-            loop.start()
-    except BaseException:
-        sim.close()
-        raise
-    return SimRig(settings, sim, master, loop, clock, lockstep)
 
 
 @contextlib.contextmanager

@@ -24,13 +24,13 @@ from collections.abc import Callable
 
 import numpy as np
 
+from app.bench.rig import SimRig
 from app.control.cia402 import State
 from app.control.loop import ControlError, Mode
 from app.control.settings import ControlSettings
 from app.control.supervisor import FaultKind
 from app.control.valves import ValveOutputs
 from app.planning.trajectory import JointTrajectory, PolySegment
-from app.sim.drives import SimRig
 
 INJECT_AT = 0.4  # s into the move: at cruise speed
 SPEED_FRACTION, ACCEL_FRACTION = 0.3, 0.8
