@@ -35,6 +35,39 @@ def core_built() -> None:
     need_core()
 
 
+@pytest.fixture
+def remote(cfg):
+    """The real-time core streaming to the simulated drives in their own process, as on the line: (settings,
+    drives, loop, clock). A shared, loaded machine may stall a whole virtual CPU for some ms: deadlines are not
+    counted, the drives' SYNC watchdog is long; everything else (heartbeat, following error, the guard, EMCY) is
+    the line's."""
+    import dataclasses
+
+    from app.control.clock import MonotonicClock
+    from app.control.loop import Mode
+    from app.control.settings import ControlSettings
+    from app.control.stream import open_stream
+    from app.sim.drives import DrivesProcess
+
+    need_core()
+    settings = ControlSettings.from_config(cfg)
+    s = dataclasses.replace(settings, rt_core="c", max_missed_deadlines=10**6, feedback_timeout=50,
+                            bus=dataclasses.replace(settings.bus, heartbeat_timeout=0.2))
+    drives = DrivesProcess(s, cfg.arm.home, realtime_priority=40, sync_watchdog=250)
+    clock = MonotonicClock()
+    try:
+        master, loop = open_stream(s, drives.bus, clock)
+        loop.start()
+        loop.enable()
+        loop.wait_for(lambda st: st.mode is Mode.HOLDING, 3.0)
+    except BaseException:
+        drives.close()
+        raise
+    yield s, drives, loop, clock
+    loop.close()
+    drives.close()
+
+
 @pytest.fixture(scope="session")
 def recorded_twin():
     """A context for a twin run recorded as the cell records (the shipped weights' and calibration's names in it):

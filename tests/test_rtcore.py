@@ -14,14 +14,11 @@ import pytest
 from app.bench import catalogue as faults
 from app.bench.rig import control_on_sim
 from app.control import rtcore
-from app.control.clock import MonotonicClock
 from app.control.loop import ControlError, Mode
 from app.control.settings import ControlSettings
-from app.control.stream import open_stream
 from app.control.supervisor import FaultKind
 from app.kinematics.model import ArmModel
 from app.planning import moves, planner
-from app.sim.drives import DrivesProcess
 
 pytestmark = pytest.mark.usefixtures("core_built")
 
@@ -45,28 +42,6 @@ def _hog(seconds: float) -> int:
     while time.monotonic() < end:
         n += 1
     return n
-
-
-@pytest.fixture
-def remote(settings, cfg):
-    """The core streaming to the simulated drives in their own process, as on the line. A shared, loaded
-    machine may stall a whole virtual CPU for some ms: deadlines are not counted, the drives' SYNC watchdog is
-    long; everything else (heartbeat, following error, the guard, EMCY) is the line's."""
-    s = dataclasses.replace(settings, rt_core="c", max_missed_deadlines=10**6, feedback_timeout=50,
-                            bus=dataclasses.replace(settings.bus, heartbeat_timeout=0.2))
-    drives = DrivesProcess(s, cfg.arm.home, realtime_priority=40, sync_watchdog=250)
-    clock = MonotonicClock()
-    try:
-        master, loop = open_stream(s, drives.bus, clock)
-        loop.start()
-        loop.enable()
-        loop.wait_for(lambda st: st.mode is Mode.HOLDING, 3.0)
-    except BaseException:
-        drives.close()
-        raise
-    yield s, drives, loop, clock
-    loop.close()
-    drives.close()
 
 
 def test_the_stream_keeps_its_period_while_python_is_stalled(remote):

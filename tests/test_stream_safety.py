@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import errno
 import logging
 import socket
 import threading
 import time
 
+import can
 import numpy as np
 import pytest
 
@@ -27,14 +29,12 @@ from app.cell.schedule import RealTime
 from app.config import tomllib
 from app.control import rtcore
 from app.control.cia402 import ENERGISED, State
-from app.control.clock import ManualClock, MonotonicClock, Ticker
+from app.control.clock import ManualClock, Ticker
 from app.control.loop import ControlError, Mode
 from app.control.settings import ControlSettings
-from app.control.stream import open_stream
 from app.control.supervisor import FaultKind
 from app.control.valves import ValveOutputs
 from app.sim.cell import shipped_calibration, twin_parts
-from app.sim.drives import DrivesProcess
 from app.sim.plant import SimConfig, TwinPlant
 
 STREAMS = ["c", "python"]
@@ -68,6 +68,19 @@ def _moving(rig, settings, speed: float = 0.3, cruise: float = 1.0) -> None:
 def _valves_safe(rig, settings) -> bool:
     io, out = settings.valves.io, rig.sim.io.outputs
     return bool(out >> io.gripper & 1) and not out >> io.cylinder & 1 and not out >> io.belt & 1
+
+
+def _sniffed(rig) -> list[int]:
+    """The identifiers of every frame the drives' side takes off the wire from now on, in order (a bus analyser)."""
+    seen: list[int] = []
+    take = rig.sim._on_frame
+
+    def sniff(msg, now):
+        seen.append(msg.arbitration_id)
+        take(msg, now)
+
+    rig.sim._on_frame = sniff
+    return seen
 
 
 def _energised(rig) -> list[int]:
@@ -178,26 +191,6 @@ def test_a_host_that_never_called_in_is_not_watched(settings, cfg, kind):
         rig.close()
 
 
-@pytest.fixture
-def remote(settings, cfg):
-    """The core streaming to the simulated drives in their own process, as on the line (test_rtcore's)."""
-    s = dataclasses.replace(settings, rt_core="c", max_missed_deadlines=10**6, feedback_timeout=50,
-                            bus=dataclasses.replace(settings.bus, heartbeat_timeout=0.2))
-    drives = DrivesProcess(s, cfg.arm.home, realtime_priority=40, sync_watchdog=250)
-    clock = MonotonicClock()
-    try:
-        master, loop = open_stream(s, drives.bus, clock)
-        loop.start()
-        loop.enable()
-        loop.wait_for(lambda st: st.mode is Mode.HOLDING, 3.0)
-    except BaseException:
-        drives.close()
-        raise
-    yield s, drives, loop, clock
-    loop.close()
-    drives.close()
-
-
 @pytest.mark.usefixtures("core_built")
 def test_the_core_stops_the_arm_when_the_whole_python_side_stalls(remote):
     s, drives, loop, clock = remote
@@ -279,14 +272,7 @@ def test_a_cell_thread_that_never_returns_stops_the_arm(kind, tmp_path, request)
 def test_each_cycle_sends_sync_before_the_setpoints_the_drives_latch_at_the_next(settings, cfg, kind):
     rig = _rig(settings, cfg, kind)
     try:
-        seen: list[int] = []
-        take = rig.sim._on_frame
-
-        def sniff(msg, now):
-            seen.append(msg.arbitration_id)
-            take(msg, now)
-
-        rig.sim._on_frame = sniff
+        seen = _sniffed(rig)
         rig.step(20)
         rpdos = {0x200 + n for n in settings.bus.nodes}
         syncs = [i for i, cob in enumerate(seen) if cob == 0x080]
@@ -326,9 +312,6 @@ def _full_queue(rig, sends: int) -> None:
     def busy(msg, timeout=None):
         if left[0] != 0:
             left[0] -= 1
-            import errno
-
-            import can
             raise can.CanOperationError("No buffer space available", errno.ENOBUFS)
         return send(msg, timeout)
 
@@ -364,21 +347,13 @@ def test_a_transmit_queue_that_stays_full_is_a_fault_naming_the_deadline(setting
 def test_pass_through_frames_go_after_the_cycles_own_and_a_few_a_cycle(settings, cfg):
     rig = _rig(settings, cfg, "c")
     try:
-        seen: list[list[int]] = []
-        take = rig.sim._on_frame
-
-        def sniff(msg, now):
-            if msg.arbitration_id == 0x080:
-                seen.append([])
-            seen[-1].append(msg.arbitration_id) if seen else None
-            take(msg, now)
-
-        rig.sim._on_frame = sniff
-        import can
+        cobs = _sniffed(rig)
         for k in range(30):  # SDO requests to a node nobody is: nothing answers, nothing changes
             rig.master.bus.send(can.Message(arbitration_id=0x600 + 100, data=bytes([0x40, k, 0, 0, 0, 0, 0, 0]),
                                             is_extended_id=False))
         rig.step(6)
+        starts = [i for i, c in enumerate(cobs) if c == 0x080]
+        seen = [cobs[a:b] for a, b in zip(starts, [*starts[1:], len(cobs)], strict=True)]
         per_cycle = [sum(1 for c in cyc if c == 0x664) for cyc in seen]
         assert sum(per_cycle) == 30 and max(per_cycle) <= rtcore.PASS_PER_CYCLE
         for cyc in seen:  # the cycle's own frames first

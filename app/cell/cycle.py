@@ -279,7 +279,8 @@ class Cycle:
             self.sink.cutting(now, asdict(rec))
         self._cur, self._next, self._ranked = None, None, None
         self.phase = Phase.NONE
-        self._state, self.fault = FAULT, cause
+        self._state = FAULT
+        self.fault = cause
         self.sink.state(now, FAULT, cause)
         log.error("fault: %s", cause)
 
