@@ -139,7 +139,6 @@ class Cycle:
         # The belt's commands, shared with the tracks; a cycle that only plans transfers has no tracks.
         belt = tracks.belt if tracks is not None else BeltTimeline(0.0, running=True)
         self.valve = BeltValve(belt, arm, model_period, self.cc.hold_s)
-        self.belt = belt
         self._closed_at = math.nan  # when the gripper's valve closed the jaws on the current cutting
         self.transfers = Transfers(cfg, self.cc, self.motion)
         self.sink = sink or NullSink()
@@ -165,6 +164,11 @@ class Cycle:
     @property
     def state(self) -> str:
         return self._state
+
+    @property
+    def belt(self) -> BeltTimeline:
+        """The belt's commands (its valve's timeline, shared with the tracks)."""
+        return self.valve.belt
 
     @property
     def in_hand(self) -> CuttingRecord | None:

@@ -195,6 +195,7 @@ class ControlLoop:
         self._controlwords = [cia402.CW_DISABLE_VOLTAGE] * n
         self._trajectory: JointTrajectory | None = None
         self._sample = 0  # of the trajectory being played
+        self._last = 0  # its last sample's index
         self._hold: np.ndarray | None = None
         self._ramp: StopRamp | None = None
         self._after_ramp = Mode.FAULTED
@@ -381,6 +382,7 @@ class ControlLoop:
             elif what == "play":
                 if self.mode in (Mode.HOLDING, Mode.MOVING):
                     self._trajectory, self._sample = cmd[1], 0
+                    self._last = last_sample(cmd[1].duration, self.period)
                     self.mode = Mode.MOVING
                 else:
                     log.warning("control: motion refused while %s", self.mode.value)
@@ -538,10 +540,9 @@ class ControlLoop:
             return self._hold
         if self.mode is Mode.MOVING:
             traj = self._trajectory
-            last = last_sample(traj.duration, self.period)
             q = traj.sample(min(self._sample * self.period, traj.duration))[0]
             self._sample += 1
-            if self._sample > last:
+            if self._sample > self._last:
                 self.mode, self._hold, self._trajectory = Mode.HOLDING, q, None
             return q
         return self._ramp.next()
