@@ -45,12 +45,13 @@ def test_a_short_run_sticks_its_cuttings(short_run):
 
 
 def test_the_feed_bounds_the_pace_by_what_it_lays_fit():
-    # A feeder laying every 12 cm on average onto a belt of 5 cm/s lays every 2.4 s while the belt runs; 10 lays
+    # A feeder laying every 24 cm of belt on average, at 10 cm/s, lays every 2.4 s while the belt runs; 10 lays
     # (one of them a crossed pair: 11 cuttings), 4 of the cuttings unfit: a fit one every 2.4 · 10 / 7 s at best.
-    f = report.feed_figures(11, 4, 10, (0.08, 0.16), 0.05)
+    f = report.feed_figures(11, 4, 10, 0.24, 0.10, chance=1)
     assert f["lay_s"] == pytest.approx(2.4) and f["fit_s"] == pytest.approx(2.4 * 10 / 7)
-    assert report.feed_figures(4, 4, 4, (0.08, 0.16), 0.05)["fit_s"] == math.inf
-    assert report.feed_figures(4, 0, 4, (0.08, 0.16), 0.0)["fit_s"] is None  # a standing belt, stocked by hand
+    assert f["touching_by_chance"] == 1
+    assert report.feed_figures(4, 4, 4, 0.24, 0.10)["fit_s"] == math.inf
+    assert report.feed_figures(4, 0, 4, None, 0.0)["fit_s"] is None  # a standing belt, stocked by hand
 
 
 def test_the_same_seed_gives_the_same_report(short_run, detector, tmp_path):

@@ -114,14 +114,18 @@ def _run(cycle, fake: FakeArm, t0: float, until, limit_s: float = 20.0) -> float
 def test_one_cutting_goes_through_every_phase_with_the_valves_in_order(rig):
     cycle, fake, tracks, book = rig
     cycle.start(0.0)
-    assert cycle.state == "homing" and fake.valves == [("gripper", False), ("push", False), ("belt", True)]
+    # The jaws open and the cylinder in at once; the belt runs from the first step (its valve told there).
+    assert cycle.state == "homing" and fake.valves == [("gripper", False), ("push", False)]
     seen = []
     t = _run(cycle, fake, 0.0, lambda: (seen.append(cycle.phase) if not seen or seen[-1] != cycle.phase else None)
              or bool(cycle.records))
     assert [p for p in seen if p != Phase.WAIT] == [Phase.HOMING, Phase.APPROACH, Phase.CLOSING, Phase.TRANSFER,
                                                     Phase.PUSHING, Phase.OPENING, Phase.RELEASED]
-    assert fake.valves == [("gripper", False), ("push", False), ("belt", True), ("gripper", True), ("push", True),
-                           ("gripper", False), ("push", False)]
+    assert [v for v in fake.valves if v[0] != "belt"] == [("gripper", False), ("push", False), ("gripper", True),
+                                                          ("push", True), ("gripper", False), ("push", False)]
+    closed = fake.valves.index(("gripper", True))
+    assert [on for name, on in fake.valves[:closed] if name == "belt"] == [True, False]  # it stands for the grasp
+    assert ("belt", True) in fake.valves[closed:]  # and runs again once the jaws hold the cutting
     rec = cycle.records[0]
     assert rec.outcome == "planted" and rec.track == 0 and tracks.retired == [0]  # the most downstream first
     assert book.state[rec.cell] == PLANTED and rec.t_start < rec.t_grasp < rec.t_insert <= t
@@ -201,8 +205,8 @@ def test_the_next_approach_is_bent_while_the_arm_is_busy_unless_the_belt_must_st
     # due within it the approach is planned unbent and the stop goes out on time.
     cycle, fake, tracks, book = rig
     searches = []
-    search = cycle.motion.bend
-    cycle.motion.bend = lambda w: searches.append(w) or search(w)
+    for motion in (cycle.motion, *cycle.targets.ride_motions):  # an approach riding the belt plans within less
+        motion.bend = lambda w, search=motion.bend: searches.append(w) or search(w)
     tracks._tracks[1] = replace(tracks._tracks[1], xy=tracks._tracks[0].xy - [0.04, 0.03])  # the next one near
     cycle.start(0.0)
     _run(cycle, fake, 0.0, lambda: cycle.phase == Phase.TRANSFER)
@@ -320,3 +324,39 @@ def test_a_tray_book_that_cannot_be_written_stops_the_cell_and_loses_nothing(rig
     _reset_and_plant_the_next(cycle, fake, book, t + 1.0)
     on_disk = json.loads(book.path.read_text())["cells"]
     assert on_disk.count(PLANTED) == 2 and on_disk[rec.cell] == PLANTED  # the next write had both
+
+
+@pytest.mark.parametrize("moved", [0.0, 0.001])
+def test_a_next_approach_planned_ahead_is_redone_where_newer_frames_move_its_cutting(rig, moved):
+    # The next approach is planned while the cutting in hand is carried to the tray, from the frames seen then. The
+    # frames that come meanwhile may put its cutting elsewhere: past [motion] max_drift the approach is planned
+    # again from them, else it goes as planned.
+    cycle, fake, tracks, book = rig
+    tracks._tracks[1] = replace(tracks._tracks[1], xy=tracks._tracks[0].xy - [0.04, 0.03])
+    cycle.start(0.0)
+    t = _run(cycle, fake, 0.0, lambda: cycle.phase == Phase.TRANSFER)
+    planned = cycle._next
+    assert planned is not None and planned.track.ident == 1
+    tracks._tracks[1] = replace(tracks._tracks[1], xy=tracks._tracks[1].xy + [moved, 0.0])
+    _run(cycle, fake, t, lambda: cycle.in_hand is not None and cycle.in_hand.track == 1)
+    went_for = np.array(cycle.in_hand.target_xyz)
+    if moved > cycle.cc.max_drift:
+        assert went_for[0] - planned.xyz[0] == pytest.approx(moved, abs=1e-4)
+    else:
+        assert np.array_equal(went_for, planned.xyz)
+
+
+def test_a_cutting_not_yet_a_target_is_held_by_the_belt_while_the_arm_is_busy(rig):
+    # The next cutting is still uncertain as the jaws close on this one: no target, so nothing planned a stop for
+    # it. The belt holds it at the hold point all the same, and once frames make it certain the arm goes for it.
+    cycle, fake, tracks, book = rig
+    tracks._tracks[1] = replace(tracks._tracks[1], xy=tracks._tracks[0].xy - [0.20, 0.0], yaw_sigma=0.2)
+    cycle.start(0.0)
+    t = _run(cycle, fake, 0.0, lambda: cycle.phase == Phase.TRANSFER)
+    assert cycle._next is None
+    assert [run for _, run in tracks.belt.scheduled(t)][-1:] == [False]  # a stop to come, for it
+    tracks._tracks[1] = replace(tracks._tracks[1], yaw_sigma=0.01)  # more frames: certain now
+    _run(cycle, fake, t, lambda: cycle.in_hand is not None and cycle.in_hand.track == 1)
+    x = tracks.predict(1, cycle._now).xy[0]
+    bx = cycle.cfg.belt.pick_x
+    assert x <= bx[0] + cycle.cc.hold_at * (bx[1] - bx[0]) + 0.002  # held where a target is held, in reach

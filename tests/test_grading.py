@@ -42,6 +42,7 @@ def _verdicts(cfg, seen, placed: list[Placed], detect, frames: int = 8) -> dict[
     frames of the belt carrying them 1 cm a frame."""
     rend, loc = seen
     rng = np.random.default_rng(7)
+    cfg = replace(cfg, belt=replace(cfg.belt, speed=0.05))  # the scenes were laid for 1 cm a frame
     tracker = pipeline.tracker(cfg)
     tracker.belt.command(0.0, True)
     grader = Grader(GradingConfig.from_config(cfg))

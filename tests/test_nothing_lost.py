@@ -347,7 +347,7 @@ def test_an_impossible_calibration_record_is_refused(tmp_path):
     ("rows = 4", "rows = 2000", "tray.rows"),
     ("  [0.0, 0.272, 0.0, 0.0],", "  [0.0, 0.0, 0.0, 0.0],", "<cell>"),  # an MD-H table with a2 = 0
     ("pick_x = [0.08, 0.28]", "pick_x = [1.5, 1.8]", "belt.pick_x"),  # would run for ever doing nothing
-    ("speed = 0.05", "speed = 0.9", "belt.speed"),  # a belt faster than the arm: likewise
+    ("speed = 0.10", "speed = 0.9", "belt.speed"),  # a belt faster than the arm: likewise
     ("margin = 0.003", "margin = 0.001", "gripper.margin"),  # jaws narrower than a target is known
     ("yaw_tolerance_deg = 20.0", "yaw_tolerance_deg = 5.0", "gripper.yaw_tolerance_deg"),
 ])

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 from app import config
@@ -22,13 +23,17 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     p.add_argument("--weights", default=None)
     p.add_argument("--threaded", action="store_true", help="the service's threads in real time, not lockstep")
     p.add_argument("--feed-gap", default=None, metavar="LO,HI",
-                   help="m from one cutting's petiole to the next's as the twin's feeder lays them (default 0.08,0.16)")
+                   help="ordered: m of clear belt between one cutting's extent and the next's (default 0.02,0.08); "
+                        "disordered: m from one petiole to the next (default 0.08,0.16)")
     p.add_argument("--unfit", type=float, default=cell.SimConfig.unfit, metavar="SHARE",
                    help="share of the feed that is unfit: too short, too long, broken, crossed pairs (default 0.1)")
+    p.add_argument("--grasp", choices=("track", "stop"), default=None,
+                   help="[motion] grasp: ride the belt as the jaws close, or stop it for each grasp (default: the "
+                        "configuration's)")
     args = p.parse_args(argv)
     if not 0 <= args.unfit <= 1:
         p.error("--unfit: a share, 0 to 1")
-    gap = cell.SimConfig.feed_gap
+    gap = cell.SimConfig.feed_gap if args.disordered else cell.SimConfig.feed_clear
     if args.feed_gap:
         try:
             lo, hi = (float(v) for v in args.feed_gap.split(","))
@@ -40,10 +45,13 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     from app.usage import open_detector
 
     cfg = config.load(config_path)
+    if args.grasp:
+        cfg = replace(cfg, tables={**cfg.tables, "motion": {**cfg.tables.get("motion", {}), "grasp": args.grasp}})
     det = open_detector(args.weights)
     with tempfile.TemporaryDirectory() as tmp:
         rep = cell.run(cfg, det, cell.SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered,
-                                              feed_gap=gap, unfit=args.unfit),
+                                              unfit=args.unfit,
+                                              **{"feed_gap" if args.disordered else "feed_clear": gap}),
                        Path(tmp), progress=False, threaded=args.threaded)
     print(json.dumps(rep))
     return 0

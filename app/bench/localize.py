@@ -46,6 +46,8 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     p.add_argument("--frames", type=int, default=500)
     p.add_argument("--belt-speed", type=float, default=None, help="m/s (default: the configured speed)")
     p.add_argument("--disordered", action="store_true")
+    p.add_argument("--dense", action="store_true",
+                   help="ordered, laid head to tail 8-16 cm petiole to petiole, not singulated")
     p.add_argument("--weights", default=None)
     p.add_argument("--seed", type=int, default=1)
     args = p.parse_args(argv)
@@ -57,8 +59,9 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     cam = calibration.load_camera()
     T = calibration.load_handeye().T_base_camera
     rate = 10.0
-    # The feeding of the cell: head to tail along the belt (the world's default spacing), the view full.
-    wc = WorldConfig(belt_speed=speed, disordered=args.disordered, feed_x=-0.40)
+    # The feeding of the cell (the world's default spacing, or --dense), the view full.
+    wc = WorldConfig(belt_speed=speed, disordered=args.disordered, feed_x=-0.40,
+                     **({"feed_clear": None} if args.dense else {}))
     world = World(cfg, wc, np.random.default_rng(args.seed))
     world.set_belt(0.0, True)  # a belt that runs throughout: no cell stops it here
     world.prefill(0.40)
@@ -76,6 +79,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     seen = defaultdict(int)
     assigned: dict[int, int] = {}
     switches = 0
+    shared_frames = 0
     track_hits: dict[int, int] = defaultdict(int)
     confirmed_tracks: set[int] = set()
     cutting_confirmed: set[int] = set()
@@ -116,6 +120,13 @@ def main(argv: list[str], config_path: str | None = None) -> int:
                 if math.isfinite(o.yaw):
                     tr_yaw = next(x.yaw for x in truths if x.ident == i)
                     yaw_errs.append(abs(math.degrees(math.atan2(math.sin(o.yaw - tr_yaw), math.cos(o.yaw - tr_yaw)))))
+        near_count: dict[int, int] = defaultdict(int)
+        for s in tracks:
+            if s.confirmed and not s.misses:
+                for i, xyz in on_view.items():
+                    if np.linalg.norm(s.xy - xyz[:2]) < 0.010:
+                        near_count[i] += 1
+        shared_frames += any(n > 1 for n in near_count.values())
         for s in tracks:
             if not s.confirmed or s.misses:
                 continue
@@ -150,6 +161,10 @@ def main(argv: list[str], config_path: str | None = None) -> int:
         "prediction_err_mm_at_1s": 1000 * statistics.mean(pred_err) if pred_err else None,
         "frame_ms": statistics.median(chain_ms),
         "frames": args.frames, "cuttings_seen": len(seen), "belt_speed": speed, "disordered": args.disordered,
+        "dense": args.dense,
+        # frames in which a cutting had more than one confirmed track within 10 mm of its petiole (where the
+        # nearest of them changing counts as a switch)
+        "frames_with_shared_cuttings": shared_frames,
         "detections_paired": int(len(errs)),
         # |error| of the cut end along the stem per paired stem end: the detector's box centre, and refined at full
         # resolution (app.perception.refine), on the same frames; and the tracks' petiole → cut end lengths.

@@ -50,6 +50,10 @@ class LoopArm:
         # What the loop's fault left at the valves: a later change starts from there, not from before the fault.
         self._outputs = self._outputs.safe()
 
+    def alive(self) -> None:
+        """The cell's call-in to the stream's host watchdog, between steps too (while it plans)."""
+        self.loop.host_alive()
+
     def gripper_closed_empty(self) -> bool | None:
         return self.loop.status.inputs.gripper_closed
 

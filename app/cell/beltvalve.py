@@ -28,17 +28,19 @@ class BeltValve:
         self._stood_since: float | None = None  # the belt stands for a cutting that is no target yet
 
     def run(self, now: float, running: bool) -> None:
-        """Run (or stop) the belt from now on, whatever was scheduled."""
-        self.belt.command(now, running)
+        """Run (or stop) the belt from the loop's next cycle on, whatever was scheduled."""
+        self.belt.command(now + self.period, running)
         self.due(now)
 
     def due(self, now: float) -> None:
-        """The valve as the timeline says now (a stop scheduled with a target falls due here)."""
-        want = self.belt.commanded(now + 0.5 * self.period)
+        """The valve as the timeline says for the loop's next cycle, when its output reaches the I/O node (the
+        timeline holds the times the belt's drive gets its commands: a stop scheduled with a target falls due a
+        period before)."""
+        want = self.belt.commanded(now + 1.5 * self.period)
         if want != self.on:
             self.valves.set_valve("belt", want)
             self.on = want
-            self.belt.command(now, want)  # when it switched, to the control period
+            self.belt.command(now + self.period, want, final=True)  # when it switches, to the control period
             if want:
                 self._stood_since = None
             else:
@@ -62,5 +64,5 @@ class BeltValve:
 
     def halted(self, now: float) -> None:
         """The controlled stop stopped the belt (the loop's safe outputs): the timeline and the valve say so."""
-        self.belt.command(now, False)
+        self.belt.command(now, False, final=True)
         self.on = False

@@ -50,6 +50,10 @@ from app.record.sink import NullSink, Sink
 
 log = logging.getLogger("cell")
 
+# The target choice's refusals that more frames may take back (app.cell.targets): a cutting refused so is worth
+# the belt holding it; one refused for where it lies or how to get there is not.
+UNCERTAIN = ("uncertain", "not confirmed", "no stem end seen")
+
 # m: the stem below the closed jaws, measured from the tool, may differ this much from the length measured on the
 # belt; more is a cut end confused, and the measured length stands
 HANGING_TOLERANCE = 0.005
@@ -134,12 +138,20 @@ class Cycle:
         self.motion = Motion(model, self.geometry, self.cc.method)
         self.gripper = GripperConfig.from_config(cfg)
         self.grader = Grader(grading or GradingConfig.from_config(cfg), self.gripper, self.cc.max_length_sigma)
-        self.targets = Targets(cfg, self.cc, self.motion, tracks, self.grader)
+        self.targets = Targets(cfg, self.cc, self.motion, tracks, self.grader, model_period)
+        alive = getattr(arm, "alive", None)  # the stream's host watchdog, called in to as each plan starts
+        if callable(alive):
+            for m in (self.motion, *self.targets.ride_motions):
+                m.alive = alive
         self.model_period = model_period  # the stepping period: a precomputed plan must start within half of it
         # The belt's commands, shared with the tracks; a cycle that only plans transfers has no tracks.
         belt = tracks.belt if tracks is not None else BeltTimeline(0.0, running=True)
         self.valve = BeltValve(belt, arm, model_period, self.cc.hold_s)
-        self._closed_at = math.nan  # when the gripper's valve closed the jaws on the current cutting
+        self._closed_at = math.nan  # when the closing jaws met the current cutting
+        self._meet_at = math.nan  # when the gripper's valve is told to close on it (the approach's meet)
+        self._playing: JointTrajectory | None = None  # the trajectory played last, and when
+        self._played_at = math.nan
+        self._queued: JointTrajectory | None = None  # to play once the one playing has ended
         self.transfers = Transfers(cfg, self.cc, self.motion)
         self.sink = sink or NullSink()
         self.zone = ZoneLedger(cfg, self.grader, self.targets, self.sink)
@@ -201,7 +213,8 @@ class Cycle:
             self.arm.set_valve("push", False)
             self.state, self.phase = HOMING, Phase.HOMING
             self._go(home, now)
-            self.valve.run(now, True)
+            # The belt from the first step on: its valve is told there, as every switch is (app.cell.beltvalve).
+            self.belt.command(now + self.model_period, True)
             log.info("start: homing")
 
     def pause(self) -> None:
@@ -240,9 +253,22 @@ class Cycle:
         return self.transfers.plan(q, cell, stem_length, self._ranked)
 
     def _go(self, traj: JointTrajectory, now: float) -> None:
+        """Play traj now, or once the trajectory playing has ended (it ends where traj starts)."""
+        if self.arm.busy():
+            self._queued = traj
+            return
         if traj.duration > 0:  # already there: nothing to stream
             self.arm.play(traj)
-        self._deadline = now + traj.duration
+        self._playing, self._played_at = traj, now
+
+    def _ends_at(self) -> float:
+        """When the loop takes the last sample of the trajectory playing (a period after its play)."""
+        return self._played_at + self.model_period + self._playing.duration if self._playing is not None else -math.inf
+
+    def _playing_at(self, now: float) -> np.ndarray:
+        """The joints the trajectory playing commands at the drives at `now` (the loop's next cycle's sample,
+        latched at the SYNC after)."""
+        return self._playing.sample(now - self._played_at - 2 * self.model_period)[0]
 
     # The state machine.
     def step(self, now: float) -> None:
@@ -281,7 +307,7 @@ class Cycle:
                 log.error("fault: the tray book could not be written (%s); it is written with its next change", e)
             self.records.append(rec)
             self.sink.cutting(now, asdict(rec))
-        self._cur, self._next, self._ranked = None, None, None
+        self._cur, self._next, self._ranked, self._queued, self._playing = None, None, None, None, None
         self.phase = Phase.NONE
         self._state = FAULT
         self.fault = cause
@@ -291,7 +317,21 @@ class Cycle:
     def _advance(self, now: float) -> None:
         self.valve.due(now)
         self.zone.scan(now, self.tracker, self._taken)
+        if self.phase == Phase.APPROACH and now >= self._meet_at - 0.5 * self.model_period:
+            # The valve reaches the I/O node at the loop's next cycle, as the tool meets the cutting (on a running
+            # belt it rides on with it).
+            self.arm.set_valve("gripper", True)
+            self.phase, self._deadline = Phase.CLOSING, now + self.model_period + self.cc.close_s + self.cc.sense_s
+            self._closed_at = now + self.model_period + self.cc.close_s
+            return
+        if self.phase == Phase.CLOSING and now >= self._deadline:
+            self._grasped(now)  # the tool may still ride the belt and lift off
+            return
         if self.arm.busy():
+            return
+        if self._queued is not None:
+            traj, self._queued, self._playing = self._queued, None, None
+            self._go(traj, now)
             return
         if self.phase == Phase.HOMING:  # homed; a stop while homing ends here too, not in a phase it never leaves
             if self.state == HOMING:
@@ -307,12 +347,6 @@ class Cycle:
                 log.info("stopped")
                 return
             self._start_cutting(now)
-        elif self.phase == Phase.APPROACH:
-            self.arm.set_valve("gripper", True)
-            self.phase, self._deadline = Phase.CLOSING, now + self.cc.close_s
-            self._closed_at = now
-        elif self.phase == Phase.CLOSING and now >= self._deadline:
-            self._grasped(now)
         elif self.phase == Phase.TRANSFER:
             if self.arm.gripper_closed_empty():  # the jaws closed on nothing: the cutting fell on the way
                 self._cur.outcome = "dropped"
@@ -355,6 +389,10 @@ class Cycle:
                                 1e3 * self._fresh_lead)
             elif not self.targets.still_valid(nxt.track, now):
                 nxt = None  # the track's yaw has moved since it was planned: plan again
+            elif nxt.ride is not None and not _same_belt(nxt.belt, self.belt, now, nxt.ride[1]):
+                nxt = None  # the belt was told otherwise since: the ride would not match it
+            elif self.targets.drift(nxt, now) > self.cc.max_drift:
+                nxt = None  # newer frames put the cutting elsewhere when the jaws meet it: plan again
         self._next = None
         if nxt is None:
             if now >= self._retry_at:
@@ -386,6 +424,9 @@ class Cycle:
                                   plan_s=[nxt.plan_s])
         self._cur_lb_from = q_from
         self._go(nxt.traj, now)
+        self._meet_at = now + self.model_period + nxt.meet
+        if nxt.ride is not None:  # the belt's timeline is final until the jaws hold the stem
+            self.belt.fixed = nxt.ride[1]
         # While the arm goes for it: the turns into its cell, ranked from where the jaws will close.
         t0 = time.perf_counter()
         alpha = self.transfers.alpha[cell]
@@ -398,15 +439,19 @@ class Cycle:
                                "arrive_s": now + nxt.traj.duration, "stem_length": nxt.stem_length,
                                # what the choice was made from, for a replay to ask it again
                                "leave_s": nxt.t_leave, "q_from": nxt.q_from.tolist(), "tracks_stamp": t.stamp,
-                               "chosen_s": nxt.t_chosen, "bend": nxt.bend})
+                               "chosen_s": nxt.t_chosen, "bend": nxt.bend,
+                               # until when the belt's timeline is final (a grasp on the move), for the replay
+                               "ride_until_s": nxt.ride[1] if nxt.ride is not None else None})
 
     def _grasped(self, now: float) -> None:
         rec = self._cur
         rec.t_grasp = now
         # The newest frame in the tracks when the jaws closed: a replay retires or disturbs the track there too.
         rec.tracks_stamp = max((t.stamp for t in self.tracker.tracks()), default=math.nan)
-        q = self.arm.joints()
-        rec.grasp_tool_xyz = fk(self.model, q)[:3, 3].tolist()
+        # Where the drives put the tool as the jaws met the stem; the transfer leaves from where the trajectory playing
+        # ends (riding the belt, it is still lifting off).
+        rec.grasp_tool_xyz = fk(self.model, self._playing_at(self._closed_at))[:3, 3].tolist()
+        q = self._playing.sample(self._playing.duration)[0] if self._playing is not None else self.arm.joints()
         if self.arm.gripper_closed_empty():
             rec.outcome = "missed"
             self.arm.set_valve("gripper", False)
@@ -437,21 +482,43 @@ class Cycle:
         traj, ps, rec.inclination, rec.turn = found
         rec.plan_s.append(ps)
         q_i = traj.sample(traj.duration)[0]
-        rec.lower_bound_s, rec.lower_bound_joint_s = self._lower_bound(self._cur_lb_from, q, q_i)
+        q_meet = self._playing_at(self._closed_at)
+        rec.lower_bound_s, rec.lower_bound_joint_s = self._lower_bound(self._cur_lb_from, q_meet, q_i)
+        busy = self.arm.busy()
         self._go(traj, now)
         self.phase = Phase.TRANSFER
         # While the cutting travels: the next target, planned from the insertion pose onwards.
         # It leaves when the release is done: the push and the opening end on control periods, so a few periods
-        # of slack make sure the plan waits for the arm, never the arm for a plan already stale.
-        self._next = self.choose(now, q_i, now + traj.duration + c.push_s + c.open_s + 4 * self.model_period,
+        # of slack make sure the plan waits for the arm, never the arm for a plan already stale. A transfer that
+        # waits for the lift-off is played a period or two after it has ended.
+        t_play = self._ends_at() + 2 * self.model_period if busy else now
+        self._next = self.choose(now, q_i, t_play + traj.duration + c.push_s + c.open_s + 4 * self.model_period,
                                  bend=True)
         self._next_fresh = False
         if self._next is not None:
             self.valve.schedule(self._next.belt_stop)
+        else:
+            self._buffer(now)
+
+    def _buffer(self, now: float) -> None:
+        """No next target while the arm is busy: the belt is the buffer. It stops where the most downstream cutting
+        not yet gone for, nor graded out, would reach the hold point (where the belt holds a target), so that one
+        is still in reach when the arm is ready to choose again (app.cell.beltvalve.idle runs it on after hold_s
+        if it stays no target)."""
+        refused = self.targets.refused  # the reasons frames may yet take back; not where it lies or how to get there
+        waiting = [t for t in self.tracker.tracks() if t.confirmed and t.ident not in self._taken
+                   and t.ident not in self.grader.verdict and float(t.xy[0]) <= self.cfg.belt.pick_x[1]
+                   and refused.get(t.ident, "uncertain").endswith(UNCERTAIN)]
+        if not waiting:
+            return
+        t = max(waiting, key=lambda t: float(t.xy[0]))
+        _, stop = self.targets.hold(t, now)
+        if stop is not None:
+            self.valve.schedule(stop)
 
     def _hanging(self, rec: CuttingRecord) -> float | None:
         """The stem below the jaws (m): from where the tool is, by the arm's own joints, to where the cut end lay
-        when the valve closed them (the stem moves on with the belt no further once they meet it), along the stem.
+        when the jaws met it (the stem moves on with the belt no further once they hold it), along the stem.
         The depth follows it one for one; measured from the petiole as seen it would carry the petiole's detection
         error and the grasp's offset along the stem. None (the length as measured stands) where the cut end is not
         known, or where this disagrees with it by more than HANGING_TOLERANCE (another cutting's end)."""
@@ -492,3 +559,10 @@ class Cycle:
         self.records.append(rec)
         self.sink.cutting(now, asdict(rec))
         self._cur = None
+
+
+def _same_belt(planned: BeltTimeline | None, live: BeltTimeline, start: float, end: float) -> bool:
+    """The belt travels as planned from start to end (within a millisecond at full speed)."""
+    if planned is None:
+        return True
+    return abs(planned.travel(start, end) - live.travel(start, end)) <= 1e-3

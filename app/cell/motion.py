@@ -4,6 +4,8 @@ configured one's path would touch)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from app.kinematics import ik
@@ -14,15 +16,23 @@ from app.planning.planner import CellPlanner
 from app.planning.trajectory import JointTrajectory
 
 
+def _nothing() -> None:
+    pass
+
+
 class Motion:
     def __init__(self, model: ArmModel, geometry: CellGeometry, method: CellPlanner) -> None:
         self.model, self.geometry, self.method = model, geometry, method
+        # Called as each plan starts: the cell's call-in to the stream's host watchdog (a cell planning a choice
+        # among several cuttings on a loaded machine is computing, not stuck; one plan is the longest it is silent).
+        self.alive: Callable[[], None] = _nothing
 
     def plan(self, waypoints: np.ndarray, fallback: bool = True, bend: np.ndarray | None = None
              ) -> tuple[JointTrajectory, float]:
         """A trajectory through the waypoints that is clear of the cell (Collision where none is found); with
         `fallback`, the other planners where the configured one's path would touch. bend: the time-optimal
         path's between the via points (topp.bend), tried first where the configured planner is that one."""
+        self.alive()
         methods = [self.method] + [m for m in planner.CELL_PLANNERS if m != self.method and fallback]
         bend = bend if self.method == CellPlanner.TOPP else None
         return planner.plan_clear(self.model, waypoints, methods, self.geometry.check, bend)
@@ -30,6 +40,7 @@ class Motion:
     def bend(self, waypoints: np.ndarray) -> np.ndarray | None:
         """The bend that gets the time-optimal planner through the waypoints soonest (None: none faster, or
         another planner is configured)."""
+        self.alive()
         return topp.bend(self.model, waypoints) if self.method == CellPlanner.TOPP else None
 
     def plan_to(self, a: np.ndarray, b: np.ndarray) -> JointTrajectory:

@@ -60,6 +60,12 @@ def table(report: dict, title: str = "simulated cell") -> str:
     lines.append(f"{'cuttings handled / planted':34} {'':>9} {handled:>4}/{planted:<4}")
     if "passed_unpicked" in report:
         lines.append(f"{'left the belt unstuck':34} {'':>9} {report['passed_unpicked']:>9}")
+    if "passed_unpicked_fit" in report:
+        lines.append(f"{'  fit, with nothing said of them':34} {'':>9} {report['passed_unpicked_fit']:>9}")
+    if report.get("moving_grasp_share") is not None:
+        lines.append(f"{'grasps on a moving belt (%)':34} {'':>9} {100 * report['moving_grasp_share']:9.2f}")
+    if "belt_stops" in report:
+        lines.append(f"{'belt stops':34} {'':>9} {report['belt_stops']:>9}")
     for why, n in sorted(report.get("refused", {}).items()):
         lines.append(f"{'  refused: ' + why:34} {'':>9} {n:>9}")
     if report.get("rejected"):
@@ -139,18 +145,36 @@ def figures(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, 
     return out
 
 
-def feed_figures(laid: int, unfit: int, lays: int, gap: tuple[float, float], speed: float) -> dict:
-    """What the twin's feeder supplied: cuttings laid, unfit (its truth: laid so, or touching another as laid) and
-    the times it laid (a crossed pair is two cuttings at once); the belt's seconds at full speed per lay (the mean
-    gap over its speed) and per fit cutting: in the long run no cell on this feed sticks fit cuttings faster, since
-    the feeder lays nothing while the belt stands. A belt that never runs (speed 0: a person lays each cutting in
-    the pick zone) has neither (None)."""
-    if speed <= 0:
-        return {"laid": laid, "unfit": unfit, "lays": lays, "lay_s": None, "fit_s": None}
-    lay_s = 0.5 * (gap[0] + gap[1]) / speed
+def feed_figures(laid: int, unfit: int, lays: int, lay_travel: float | None, speed: float, chance: int = 0) -> dict:
+    """What the twin's feeder supplied: cuttings laid, unfit (its truth: laid so, or touching another as laid, of
+    which `chance` touched by chance, apart from the feeder's unfit share) and
+    the times it laid (a crossed pair is two cuttings at once); the belt's seconds at full speed per lay (the belt's
+    travel per lay, `lay_travel` m, over its speed) and per fit cutting: in the long run no cell on this feed
+    sticks fit cuttings faster, since the feeder lays nothing while the belt stands. A belt that never runs (speed
+    0: a person lays each cutting in the pick zone) has neither (None)."""
+    out = {"laid": laid, "unfit": unfit, "touching_by_chance": chance, "lays": lays}
+    if speed <= 0 or lay_travel is None:
+        return out | {"lay_s": None, "fit_s": None}
+    lay_s = lay_travel / speed
     fit = laid - unfit
-    return {"laid": laid, "unfit": unfit, "lays": lays, "lay_s": lay_s,
+    return out | {"lay_s": lay_s,
             "fit_s": lay_s * lays / fit if fit > 0 else math.inf}
+
+
+def fate_figures(unfit: dict[int, str], fell: set[int], fates: dict[int, tuple[str, str]],
+                 grasps: list[tuple[bool, bool]]) -> dict:
+    """Against the twin's truth: fit cuttings that rode off the belt unstuck with nothing said of them
+    (`passed_unpicked_fit`), those the cell refused, by reason, and of the jaws' closes the share made on a moving
+    belt (`moving_grasp_share`; `grasps` per close: on a moving belt, a cutting held)."""
+    fit_fell = [i for i in fell if i not in unfit]
+    refused: dict[str, int] = {}
+    for i in fit_fell:
+        what, why = fates.get(i, ("", ""))
+        if what == "refused":
+            refused[why] = refused.get(why, 0) + 1
+    return {"passed_unpicked_fit": sum(1 for i in fit_fell if i not in fates), "refused_fit": refused,
+            "grasps": len(grasps),
+            "moving_grasp_share": sum(m for m, _ in grasps) / len(grasps) if grasps else None}
 
 
 # The twin's kinds of unfit cutting, per reason grading gives (app.cell.grading.REASONS).

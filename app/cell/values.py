@@ -7,8 +7,16 @@ import math
 from dataclasses import dataclass, field
 
 from app.config import CellConfig, read_section, toml
+from app.names import Named
 from app.planning import planner
 from app.planning.planner import CellPlanner
+
+
+class Grasp(Named):
+    """How the jaws meet a cutting on a running belt ([motion] grasp)."""
+
+    TRACK = "track"  # the tool rides the belt: the approach ends at its speed, the jaws close as it follows
+    STOP = "stop"  # the belt stands for each grasp and runs again once the jaws hold
 
 
 @dataclass(frozen=True)
@@ -42,12 +50,20 @@ class CycleConfig:
     open_s: float = field(default=0.08, metadata=toml(positive=True))
     push_s: float = field(default=0.15, metadata=toml(positive=True))
     method: CellPlanner = field(default=CellPlanner.TOPP, metadata=toml("planner", choices=planner.CELL_PLANNERS))
+    grasp: Grasp = field(default=Grasp.STOP, metadata=toml())
+    # s of the approach's end over which the tool takes up the belt's speed, and of the lift-off over which it
+    # gives it up (grasp = "track")
+    ride_in_s: float = field(default=0.3, metadata=toml(positive=True))
+    # s from the jaws' close to the cell reading their switch (the I/O node's input, a few control periods on)
+    sense_s: float = field(default=0.02, metadata=toml(positive=True))
     max_sigma: float = 0.002  # m: a target whose predicted position is less certain is refused
     max_yaw_sigma: float = math.radians(3)  # the jaws tolerate a turn of 20°; the yaw must be far surer
     # m: the petiole → cut end length sets the depth one for one (25–30 mm allowed around 27.5): a target whose
     # length is less certain waits for more frames (the belt holds it), and rides off if they never make it so
     max_length_sigma: float = 0.0005
     yaw_replan: float = math.radians(5)  # a precomputed plan whose target's yaw has since moved this far is redone
+    # m: ... and one whose cutting newer frames predict this far from where the jaws would meet it
+    max_drift: float = field(default=0.0004, metadata=toml(positive=True))
     plan_compute_s: float = 0.05  # s a choice and its plan take on the target device, when made at the start
     # s a bend's search (topp.bend) may take on the target device: searched only where the belt's valve has nothing
     # due sooner, for the cycle's step that switches it waits on the search

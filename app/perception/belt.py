@@ -24,12 +24,18 @@ class BeltTimeline:
     t0: float = -math.inf
     _times: list[float] = field(default_factory=list)
     _runs: list[bool] = field(default_factory=list)
+    # Until this time the timeline is final (a trajectory riding the belt was planned on it): a later command for
+    # an earlier time takes effect at it instead.
+    fixed: float = -math.inf
 
     def copy(self) -> BeltTimeline:
-        return BeltTimeline(self.ramp_s, self.running, self.t0, list(self._times), list(self._runs))
+        return BeltTimeline(self.ramp_s, self.running, self.t0, list(self._times), list(self._runs), self.fixed)
 
-    def command(self, t: float, running: bool) -> None:
-        """The belt is commanded to run (or stop) at t; a command at or after t that was scheduled goes."""
+    def command(self, t: float, running: bool, final: bool = False) -> None:
+        """The belt is commanded to run (or stop) at t; a command at or after t that was scheduled goes. Before
+        `fixed` a command moves to it, but for a `final` one (the valve's switch as it happened, a stop)."""
+        if not final and t < self.fixed:
+            t = self.fixed
         i = bisect.bisect_left(self._times, t)
         del self._times[i:], self._runs[i:]
         self._times.append(t)

@@ -278,6 +278,9 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
             chosen = t.get("chosen_s", t["leave_s"])  # recordings before the belt was run: when it left
             chosen = chosen if isinstance(chosen, (int, float)) and math.isfinite(chosen) else t["leave_s"]
             belt_until(chosen)
+            # The cell made its belt's timeline final while the tool rode the belt (app.cell.targets, ride).
+            tracker.belt.fixed = max((r["ride_until_s"] for r in ctx.targets if r.get("stamp", math.inf) <= chosen
+                                      and isinstance(r.get("ride_until_s"), (int, float))), default=-math.inf)
             got = cycle.choose(chosen, np.array(t["q_from"], dtype=float), t["leave_s"], t.get("bend") is True)
             row = {"stamp": t["stamp"], "cell": t.get("cell"), "recorded_track": t["track"],
                    "recorded_xyz": t["xyz"], "replayed_track": None, "replayed_xyz": None, "error_m": None}

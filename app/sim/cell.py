@@ -21,7 +21,7 @@ from app import calibration
 from app.cell import report
 from app.cell.assembly import Calibration, Cell, Parts
 from app.cell.cycle import RUNNING
-from app.cell.report import feed_figures, grading_figures
+from app.cell.report import fate_figures, feed_figures, grading_figures
 from app.cell.schedule import SAFE_STOP_S, Lockstep, RealTime, at_rest
 from app.config import CellConfig
 from app.errors import CellError
@@ -160,7 +160,9 @@ class TwinRun:
             planted = {r["ident"] for r in self.plant.results}
             rep["grading"] = grading_figures(self.world.unfit, planted, self.world.fell, self.fates)
             w = self.world
-            rep["feed"] = feed_figures(w.fed, len(w.unfit), w.lays, self.sc.feed_gap, self.cfg.belt.speed)
+            rep.update(fate_figures(w.unfit, w.fell, self.fates, self.plant.grasps))
+            rep["feed"] = feed_figures(w.fed, len(w.unfit), w.lays, w.lay_travel(), self.cfg.belt.speed,
+                                      len(set(w.unfit) - w.laid_unfit))
         rep["composition"] = "threaded" if self.threaded else "lockstep"
         if self.threaded:
             rep["frames_kept"] = self.plant.source.kept()  # of the camera's, by the perception thread

@@ -401,8 +401,9 @@ class SimIoNode(SimNode):
         self.node.add_read_callback(self._read_live)
         self.outputs = 0
         self.estop_pressed = False
-        # A stem between the jaws keeps them from closing fully: the sensor then reads open. Set by the world.
-        self.jaws_blocked = False
+        # The jaws have closed fully, with nothing between them (set by the world: they take their time to close,
+        # and a stem between them keeps them from closing fully); the sensor reads closed only then.
+        self.jaws_shut = False
         self._bits = (gripper_bit, gripper_closed_bit, estop_bit)
 
     def _read_live(self, index: int, subindex: int, od: cod.ODVariable) -> int | None:
@@ -416,7 +417,7 @@ class SimIoNode(SimNode):
     def inputs(self) -> int:
         gripper, closed, estop = self._bits
         b = 0
-        if closed is not None and self.outputs >> gripper & 1 and not self.jaws_blocked:
+        if closed is not None and self.outputs >> gripper & 1 and self.jaws_shut:
             b |= 1 << closed
         if estop is not None and not self.estop_pressed:
             b |= 1 << estop

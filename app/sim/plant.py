@@ -77,7 +77,9 @@ class SimConfig:
     time_limit: float = 600.0  # simulated seconds
     drop_probability: float = 0.002  # a cutting slipping from closed jaws on the way to the tray
     nudge_probability: float = 0.0  # a cutting pushed aside by the closing jaws (a miss; it lies on)
-    # m from one cutting's petiole to the next's as they are laid, drawn uniformly: a worker keeps the belt full
+    # Ordered (singulated): m of clear belt between one cutting's extent, leaves included, and the next's, drawn
+    # uniformly; disordered: m from one cutting's petiole to the next's (app.sim.world.WorldConfig)
+    feed_clear: tuple[float, float] = (0.02, 0.08)
     feed_gap: tuple[float, float] = (0.08, 0.16)
     # Share of the feed that is unfit (too short, too long, broken, crossed pairs: app.sim.world.UNFIT): the
     # cell's grading should leave them on the belt
@@ -185,7 +187,7 @@ def world_config(cfg: CellConfig, sc: SimConfig) -> WorldConfig:
     """The twin's world for a run: the cell's belt, the run's feed and its mishaps."""
     return WorldConfig(belt_speed=cfg.belt.speed, belt_ramp_s=cfg.belt.ramp_s, disordered=sc.disordered,
                        drop_probability=sc.drop_probability, nudge_probability=sc.nudge_probability,
-                       feed_gap=sc.feed_gap, unfit=sc.unfit, variety=sc.variety)
+                       feed_clear=sc.feed_clear, feed_gap=sc.feed_gap, unfit=sc.unfit, variety=sc.variety)
 
 
 class TwinPlant:
@@ -219,8 +221,10 @@ class TwinPlant:
         self.source = TwinCamera(self, rend, np.random.default_rng(sc.seed + 2), sc.frame_rate)
         self.held: Held | None = None
         self.results: list[dict] = []  # per insertion: the world's truth of it
+        self.grasps: list[tuple[bool, bool]] = []  # per close of the jaws: (on a moving belt, a cutting held)
         self._outputs = 0
         self._drop_at: float | None = None
+        self._meet_at: float | None = None  # when the closing jaws meet the stem (the valve closed them before)
         self._grasp_err: list[float] = []
         if threaded:
             self.drives.after_frames = self._react_now
@@ -267,17 +271,24 @@ class TwinPlant:
         pushed, was_pushed = out >> bits.cylinder & 1, was >> bits.cylinder & 1
         belt, was_belt = out >> bits.belt & 1, was >> bits.belt & 1
         self._outputs = out
-        if out == was and (self._drop_at is None or now < self._drop_at):
+        if out == was and (self._drop_at is None or now < self._drop_at) and (
+                self._meet_at is None or now < self._meet_at):
             return
         with self.lock:
             if belt != was_belt:
                 self.world.set_belt(now, bool(belt))
             if closed and not was_closed:
+                # The jaws take close_s to meet the stem: the grasp is decided then, with the tool where the drives
+                # put it and the stem where the belt carried it meanwhile.
+                self._meet_at = now + self.world.wc.jaw_close_s
+            if self._meet_at is not None and now >= self._meet_at and closed:
+                self._meet_at = None
                 tool = self._tool()
                 self.world.advance(now)
                 before = {p.ident: p.petiole(self.world.cfg.belt.height) for p in self.world.on_belt}
                 self.held = self.world.grasp(tool)
-                io.jaws_blocked = self.held is not None
+                io.jaws_shut = self.held is None
+                self.grasps.append((self.world.belt.gain(now) > 0.0, self.held is not None))
                 if self.held is not None:
                     self._grasp_err = (tool[:3, 3] - before[self.held.placed.ident]).tolist()
                     # A cutting slipping from the jaws does so on the way, half a second after the grasp.
@@ -286,10 +297,10 @@ class TwinPlant:
                 self.results.append({"ident": self.held.placed.ident, "grasp_error": self._grasp_err,
                                      **self.world.insert(self.held, self._tool())})
             if not closed and was_closed:
-                self.held, io.jaws_blocked = None, False
+                self.held, io.jaws_shut, self._meet_at = None, False, None
             if self.held is not None and self._drop_at is not None and now >= self._drop_at:
                 log.info("the cutting fell from the gripper")
-                self.held, io.jaws_blocked, self._drop_at = None, False, None
+                self.held, io.jaws_shut, self._drop_at = None, True, None
 
     def passed(self, now: float) -> int:
         """Cuttings that left the belt unstuck by time now."""

@@ -34,8 +34,11 @@ log = logging.getLogger("sim")
 class WorldConfig:
     belt_speed: float = 0.02  # m/s at full speed, while its valve is on
     belt_ramp_s: float = 0.2  # s from standing to full speed and back (the cell assumes [layout.belt] ramp_s)
-    # m between one cutting laid on the belt and the next (petiole to petiole, drawn uniformly): a worker lays
-    # them by eye, as fast as the belt takes them away; with the belt stopped, no more are laid.
+    # Ordered (singulated): m of clear belt between one cutting's extent (leaves included) and the next's, drawn
+    # uniformly; a worker or a vibrating singulator lays each along the belt as it runs, none while it stands.
+    feed_clear: tuple[float, float] | None = (0.02, 0.08)
+    # Disordered (tipped out of a crate), or ordered with no clear belt asked for (feed_clear None: laid head to
+    # tail as fast as the belt takes them): m from one cutting's petiole to the next's, drawn uniformly.
     feed_gap: tuple[float, float] = (0.08, 0.16)
     feed_x: float = -0.30  # where the feeder lays them (base x of the petiole), upstream of the camera's view
     belt_y: float = 0.32
@@ -44,6 +47,9 @@ class WorldConfig:
     jaw_margin: float = 0.003  # m, each side of the stem
     jaw_half_length: float = 0.008  # m, along the stem
     jaw_yaw_tolerance: float = math.radians(20)
+    # s from the valve's switch to the jaws meeting the stem (MHZ2-16 at 0.5 MPa: SMC gives 0.1 s; the cell assumes
+    # [motion] close_s)
+    jaw_close_s: float = 0.10
     grip_force: tuple[float, float] = (30.0, 36.0)
     shear_limit: tuple[float, float] = (60.4, 6.0)  # N, mean and spread of the stems' limit load
     medium_sigma: float = 0.001  # m
@@ -90,12 +96,17 @@ class World:
     fell: set[int] = field(default_factory=set)  # idents of the cuttings that left the belt unstuck
     belt: BeltTimeline | None = None  # the belt as it moves (its valve's commands, its ramp); stopped at first
     belt_pos: float = 0.0  # m the belt has moved
-    _next_lay_pos: float = 0.0
+    _next_lay_pos: float = 0.0  # belt_pos at which the pending lay goes down
+    _pending: list[Placed] = field(default_factory=list)  # the next lay, drawn, at the feeder
+    _rear: float = math.inf  # ordered: the last lay's upstream edge, on the belt (base x less belt_pos)
+    _first_lay_pos: float | None = None  # belt_pos at the first and the last lay (the feed's pace)
+    _last_lay_pos: float = 0.0
     _feed_left: int = 0
     _empty_since: float | None = None
     _laid_at: float = 0.0
     # The truth of grading: per cutting ident, why it is unfit (UNFIT), for those that are.
     unfit: dict[int, str] = field(default_factory=dict)
+    laid_unfit: set[int] = field(default_factory=set)  # of those, the ones the feeder laid so (its unfit share)
 
     def __post_init__(self) -> None:
         if self.belt is None:
@@ -111,22 +122,26 @@ class World:
         self.belt.command(t, running)
         self.belt.forget_before(t)
 
-    def _gap(self) -> float:
-        return float(self.rng.uniform(*self.wc.feed_gap))
-
     def prefill(self, until_x: float) -> None:
-        """Lay cuttings as if the feeder had been running: gaps apart along the belt from until_x upstream to the
-        feeder, the most downstream first. A stopped belt gets one, in the pick zone, whatever until_x."""
+        """Lay cuttings as if the line had been running: the feeder's spacing, the most downstream petiole at
+        until_x. A stopped belt gets one, in the pick zone, whatever until_x."""
         if self.wc.belt_speed <= 0:  # a stopped belt: the first cutting is laid in the pick zone
             self._feed_left += 1
             self._lay(self.t, in_zone=True)
             return
-        x = until_x
-        while x >= self.wc.feed_x:
-            self._feed_left += 1
-            self._lay(self.t, behind=x - self.wc.feed_x)
-            x -= self._gap()
-        self._next_lay_pos = self.belt_pos + (self.wc.feed_x - x)  # the next one a gap behind the last
+        while True:
+            self._draw()
+            step = max(0.0, self._next_lay_pos - self.belt_pos)
+            lead = max((p.petiole(0.0)[0] for p in self.on_belt), default=-math.inf)
+            if lead + step > until_x:
+                break
+            self._shift(step)
+            self._feed_left += len(self._pending)
+            self._lay(self.t)
+
+    def _shift(self, dx: float) -> None:
+        self.on_belt = [Placed(p.cutting, p.x + dx, p.y, p.heading, p.lift, p.ident) for p in self.on_belt]
+        self.belt_pos += dx
 
     def advance(self, t: float) -> None:
         """Move the belt to time t, as its valve says, feeding by spacing; cuttings past the belt's end fall off.
@@ -147,38 +162,69 @@ class World:
             return
         dx = self.wc.belt_speed * self.belt.travel(self.t, t) if t > self.t else 0.0
         if dx > 0:
-            self.on_belt = [Placed(p.cutting, p.x + dx, p.y, p.heading, p.lift, p.ident) for p in self.on_belt]
-            self.belt_pos += dx
-        while self._feed_left and self._next_lay_pos <= self.belt_pos:
+            self._shift(dx)
+        while self._feed_left:
+            self._draw()
+            if self._next_lay_pos > self.belt_pos:
+                break
             self._lay(t, behind=self.belt_pos - self._next_lay_pos)
-            self._next_lay_pos += self._gap()
         self.t = max(self.t, t)
         keep = [p for p in self.on_belt if p.petiole(0.0)[0] < self.wc.end_x]
         self.fell.update(p.ident for p in self.on_belt if p.petiole(0.0)[0] >= self.wc.end_x)
         self.on_belt = keep
 
-    def _lay(self, when: float, in_zone: bool = False, behind: float = 0.0) -> None:
-        """A cutting laid at the feeder (in the pick zone by hand), carried `behind` m on since."""
+    def _draw(self) -> None:
+        """The next lay drawn, at the feeder, and when it goes down: ordered, once the last lay's upstream edge
+        is a clear gap past its downstream edge; disordered, a petiole gap behind the last lay's."""
+        if self._pending:
+            return
         wc = self.wc
-        x = 0.5 * sum(self.cfg.belt.pick_x) if in_zone else wc.feed_x
         kind = UNFIT[int(self.rng.integers(len(UNFIT)))] if wc.unfit > 0 and self.rng.random() < wc.unfit else ""
-        (p,) = scenes.scene(self.rng, (x, wc.belt_y), (0.01, 0.02 if not wc.disordered else 0.05),
+        (p,) = scenes.scene(self.rng, (wc.feed_x, wc.belt_y), (0.01, 0.02 if not wc.disordered else 0.05),
                             wc.disordered, count=1, first_ident=self.fed, unfit="" if kind == "crossed" else kind,
                             variety=wc.variety)
-        laid = [Placed(p.cutting, p.x + behind, p.y, p.heading, p.lift, p.ident)]
-        if kind == "crossed":
-            laid.append(self._across(laid[0], self.fed + 1))
+        self._pending = [p] if kind != "crossed" else [p, self._across(p, self.fed + 1)]
+        if self.lays == 0:
+            self._next_lay_pos = self.belt_pos
+        elif wc.disordered or wc.feed_clear is None:
+            self._next_lay_pos = self._last_lay_pos + float(self.rng.uniform(*wc.feed_gap))
+        else:
+            front = max(extent_x(q)[1] for q in self._pending)
+            self._next_lay_pos = front + float(self.rng.uniform(*wc.feed_clear)) - self._rear
+
+    def _lay(self, when: float, in_zone: bool = False, behind: float = 0.0) -> None:
+        """The pending lay put down at the feeder (in the pick zone by hand), carried `behind` m on since."""
+        if in_zone:
+            (p,) = scenes.scene(self.rng, (0.5 * sum(self.cfg.belt.pick_x), self.wc.belt_y), (0.01, 0.02),
+                                self.wc.disordered, count=1, first_ident=self.fed, variety=self.wc.variety)
+            pending = [p]
+        else:
+            self._draw()
+            pending, self._pending = self._pending, []
+        laid = [Placed(p.cutting, p.x + behind, p.y, p.heading, p.lift, p.ident) for p in pending]
         for q in laid:
             self._touching(q)
             if q.cutting.unfit:
                 self.unfit[q.ident] = q.cutting.unfit
+                self.laid_unfit.add(q.ident)
             self.on_belt.append(q)
             self.fed += 1
             self._feed_left = max(0, self._feed_left - 1)
-        if kind == "crossed":
+        if len(laid) == 2:
             self.unfit.update({q.ident: "crossed" for q in laid})
+            self.laid_unfit.update(q.ident for q in laid)
         self.lays += 1
         self._laid_at = when
+        lay_pos = self.belt_pos - behind
+        self._first_lay_pos = lay_pos if self._first_lay_pos is None else self._first_lay_pos
+        self._last_lay_pos = lay_pos
+        self._rear = min(extent_x(q)[0] for q in laid) - self.belt_pos
+
+    def lay_travel(self) -> float | None:
+        """m of belt per lay, first lay to last (None before the second)."""
+        if self._first_lay_pos is None or self.lays < 2:
+            return None
+        return (self._last_lay_pos - self._first_lay_pos) / (self.lays - 1)
 
     def _across(self, a: Placed, ident: int) -> Placed:
         """A cutting laid over a's lower stem at a steep angle, its own lower stem crossing a's."""
@@ -274,6 +320,12 @@ class World:
 
     def truth(self) -> list[Placed]:
         return list(self.on_belt)
+
+
+def extent_x(p: Placed) -> tuple[float, float]:
+    """The least and greatest base x of a cutting's parts, leaves and roots included."""
+    xs = [p.to_world(np.column_stack([part.poly, np.zeros(len(part.poly))]), 0.0)[:, 0] for part in p.cutting.parts]
+    return float(min(x.min() for x in xs)), float(max(x.max() for x in xs))
 
 
 def _segments(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray) -> float:

@@ -1,0 +1,188 @@
+"""The line as it is: a singulated feed, jaws that take their time to close on a stem the belt carries on, and
+the grasp on the move. The cell's own parts (detector, tracker, target choice, planner, control loop) against
+the twin, the jaws closed by hand on a cutting the belt brings."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from app import config, layout
+from app.cell.values import Grasp
+from app.cli import DEFAULT_WEIGHTS
+from app.perception.belt import BeltTimeline
+from app.perception.detector import Detector
+from app.sim import cell
+from app.sim.world import World, WorldConfig, extent_x
+
+
+@pytest.fixture(scope="module")
+def detector():
+    return Detector.open(DEFAULT_WEIGHTS)
+
+
+def with_grasp(cfg: config.CellConfig, grasp: str, **motion) -> config.CellConfig:
+    return replace(cfg, tables={**cfg.tables, "motion": {**cfg.tables.get("motion", {}), "grasp": grasp, **motion}})
+
+
+def test_the_ordered_feed_lays_cuttings_singly_with_clear_belt_between(cfg):
+    w = World(cfg, WorldConfig(belt_speed=0.1, unfit=0.0), np.random.default_rng(7))
+    w.feed(40)
+    w.set_belt(0.0, True)
+    on_belt = {}  # each cutting's extent along the belt, in the belt's own coordinate
+    for k in range(1, 401):
+        w.advance(0.05 * k)
+        for p in w.on_belt:
+            lo, hi = extent_x(p)
+            on_belt.setdefault(p.ident, (lo - w.belt_pos, hi - w.belt_pos))
+    laid = sorted(on_belt.values(), reverse=True)
+    assert len(laid) >= 8  # 2 m of belt
+    gaps = [a[0] - b[1] for a, b in zip(laid, laid[1:], strict=False)]
+    assert min(gaps) >= 0.02 - 1e-9 and max(gaps) <= 0.08 + 0.005  # a lay goes down within a step's travel
+    assert w.unfit == {}  # none touches another: no crossing by chance
+
+
+def test_the_feed_outpaces_the_arm_and_the_report_says_by_how_much(cfg):
+    w = World(cfg, WorldConfig(belt_speed=0.1, unfit=0.1), np.random.default_rng(3))
+    w.feed(1000)
+    w.set_belt(0.0, True)
+    w.advance(200.0)
+    lay_s = w.lay_travel() / 0.1
+    assert 1.8 < lay_s < 3.0  # a 16 cm cutting, its leaves and roots, and 2-8 cm of clear belt, at 0.1 m/s
+    assert set(w.unfit) == w.laid_unfit  # ordered: only what the feeder laid unfit
+
+
+def test_a_command_inside_a_ride_takes_effect_after_it():
+    belt = BeltTimeline(0.2, running=True, t0=0.0)
+    belt.fixed = 2.0
+    belt.command(1.0, False)
+    assert belt.commanded(1.5) and not belt.commanded(2.0)
+    belt.command(1.2, True, final=True)  # the valve's own switch, as it happened, stays where it was
+    assert belt.scheduled(1.1) == [(1.2, True)]
+
+
+class Line:
+    """A twin run with the cycle idle: the test runs the belt and closes the jaws itself."""
+
+    def __init__(self, cfg, detector, tmp_path, seed: int = 3) -> None:
+        self.r = cell.TwinRun(cfg, detector, cell.SimConfig(cuttings=4, seed=seed, unfit=0.0), tmp_path)
+        self.p = self.r.scheduler.period
+
+    @property
+    def now(self) -> float:
+        return self.r.scheduler.t - self.p  # the time of the cell's last step: a play now is taken next cycle
+
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            self.r.scheduler.step()
+            self.r.cycle.valve.due(self.now)
+
+    def belt(self, running: bool, at: float | None = None) -> None:
+        self.r.cycle.belt.command(self.now if at is None else at, running)
+        self.r.cycle.valve.due(self.now)
+
+    def target(self, timeout: float = 20.0):
+        """The first choice the cell's target choice makes, leaving now."""
+        for _ in range(round(timeout / self.p)):
+            self.step()
+            if round(self.now / self.p) % 25 == 0:
+                c = self.r.cycle.targets.choose(self.now, self.r.arm.joints(), self.now + 0.05, set())
+                if c is not None:
+                    return c
+        raise AssertionError("no target came")
+
+    def play(self, choice) -> None:
+        """The choice's approach played when it leaves, the belt's timeline final for its ride (as the cycle does)."""
+        self.r.cycle.valve.schedule(choice.belt_stop)
+        while self.now < choice.t_leave - 0.5 * self.p:
+            self.step()
+        self.r.arm.play(choice.traj)
+        if choice.ride is not None:
+            self.r.cycle.belt.fixed = choice.ride[1]
+
+    def close_at(self, when: float) -> tuple[bool, bool]:
+        """The valve told to close at `when` (a cell step); the jaws' outcome (on a moving belt, held)."""
+        while self.now < when - 0.5 * self.p:
+            self.step()
+        self.r.arm.set_valve("gripper", True)
+        grasps = len(self.r.plant.grasps)
+        while len(self.r.plant.grasps) == grasps:
+            self.step()
+        return self.r.plant.grasps[-1]
+
+    def close(self) -> None:
+        self.r.close()
+
+
+def grasp_error_mm(line: Line) -> float:
+    x, y, _ = line.r.plant._grasp_err
+    return 1e3 * math.hypot(x, y)
+
+
+def test_a_stem_the_belt_carries_past_the_closing_jaws_is_missed_unless_the_tool_rides_with_it(
+        cfg, detector, tmp_path):
+    # Without the ride: the tool stands where the cutting will be as the valve switches; the jaws take 0.1 s to
+    # meet the stem, which the belt has carried 10 mm on by then, past the jaws' 8 mm half-length.
+    line = Line(with_grasp(cfg, "stop"), detector, tmp_path / "a")
+    try:
+        line.belt(True)
+        line.step(10)
+        c = line.target()
+        tg = line.r.cycle.targets
+        t_leave, arrive, traj = line.now, line.now + 1.0, None
+        for _ in range(3):
+            pred = line.r.tracker.predict(c.track.ident, arrive)
+            traj = tg.approach(line.r.arm.joints(), layout.grasp_pose(pred.yaw, np.array([*pred.xy, pred.z])))[0]
+            arrive = t_leave + tg.lag + traj.duration
+        line.r.arm.play(traj)
+        line.belt(True)
+        moving, held = line.close_at(t_leave + line.p + traj.duration)
+        assert moving and not held
+    finally:
+        line.close()
+    # With it: the approach ends at the belt's speed over the cutting and the tool follows it while the jaws close.
+    # The belt holds a target only at the pick zone's end: it runs through this grasp.
+    line = Line(with_grasp(cfg, "track", hold_at=0.95), detector, tmp_path / "b")
+    try:
+        line.belt(True)
+        line.step(10)
+        c = line.target()
+        assert c.ride is not None and line.r.cycle.cc.grasp == Grasp.TRACK
+        line.play(c)
+        moving, held = line.close_at(c.t_leave + line.p + c.meet)
+        assert moving and held
+        assert grasp_error_mm(line) <= 1.5  # the stem moved 10 mm while the jaws closed; the tool with it
+        # The tool rides on and lifts off, and comes to rest: the trajectory ends within the joints' limits.
+        line.step(round((c.traj.duration - c.meet) / line.p) + 5)
+        assert line.r.cycle.arm.fault() is None and not line.r.arm.busy()
+    finally:
+        line.close()
+
+
+@pytest.mark.parametrize("running", [True, False])
+def test_a_belt_that_stops_or_starts_under_a_tracked_grasp_is_followed(cfg, detector, tmp_path, running):
+    """The belt's valve switches as the tool rides in: the ride follows the belt's ramp as its timeline says."""
+    line = Line(with_grasp(cfg, "track", hold_at=0.95), detector, tmp_path)
+    try:
+        line.belt(True)
+        line.step(10)
+        c = line.target()
+        if not running:  # stopped, to start again as the tool comes down
+            line.belt(False)
+            line.step(100)
+            c = line.target()
+        switch = c.t_leave + c.meet - 0.15  # the ramp (0.2 s) spans the jaws' meeting
+        line.belt(not running, at=switch)
+        c = line.r.cycle.targets.choose(line.now, line.r.arm.joints(), line.now + 0.05, set())
+        assert c is not None and c.ride is not None
+        line.play(c)
+        line.belt(running, at=c.ride[0] + 0.01)  # told inside the ride: it waits for the ride's end
+        assert line.r.cycle.belt.scheduled(line.now)[-1][0] == pytest.approx(c.ride[1])
+        moving, held = line.close_at(c.t_leave + line.p + c.meet)
+        assert held
+        assert grasp_error_mm(line) <= 1.5
+        line.step(round((c.traj.duration - c.meet) / line.p) + 5)
+        assert line.r.cycle.arm.fault() is None
+    finally:
+        line.close()
