@@ -100,6 +100,11 @@ class CellConfig:
         """A Reader over the top-level table `name` ([bus], [detector], …) that names keys in errors."""
         return Reader(self.path, self.tables, "").section(name)
 
+    def with_keys(self, table: str, **values: Any) -> CellConfig:
+        """This configuration with keys of the top-level table `table` set (a command line's override); the
+        sections read from dataclasses read and check them as they would the file's."""
+        return dataclasses.replace(self, tables={**self.tables, table: {**self.tables.get(table, {}), **values}})
+
 
 class Reader:
     """Typed access to a parsed TOML table that names the dotted key in every error."""

@@ -21,11 +21,6 @@ def detector():
     return Detector.open(DEFAULT_WEIGHTS)
 
 
-# Cuttings laid a length apart, as in the paper's whole-machine experiment: one in the pick zone at a time, so
-# a miss is gone for again before any other.
-SPACED = (0.16, 0.18)
-
-
 @pytest.fixture(scope="module")
 def short_run(detector, tmp_path_factory):
     return cell.run(config.load(), detector, cell.SimConfig(cuttings=2, seed=3, unfit=0.0),
@@ -119,7 +114,7 @@ def test_pause_holds_between_cuttings_and_a_full_tray_waits_for_tray_replaced(de
 def test_a_grasp_that_closes_on_nothing_is_counted_the_jaws_rise_clear_and_the_cell_goes_on(detector, tmp_path):
     # A finger pushes every cutting aside as the jaws close: each grasp, and each second try, closes on nothing.
     c = cell.TwinRun(config.load(), detector, cell.SimConfig(cuttings=2, seed=0, nudge_probability=1.0,
-                                                             feed_gap=SPACED, unfit=0.0), tmp_path)
+                                                             unfit=0.0), tmp_path)
     played = []
     play = c.arm.play
     c.arm.play = lambda traj: (played.append((len(c.cycle.records), traj)), play(traj))[1]
@@ -147,7 +142,7 @@ def test_a_grasp_that_closes_on_nothing_is_counted_the_jaws_rise_clear_and_the_c
 
 def test_a_cutting_pushed_aside_by_the_jaws_is_found_again_and_stuck(detector, tmp_path):
     c = cell.TwinRun(config.load(), detector, cell.SimConfig(cuttings=2, seed=0, nudge_probability=1.0,
-                                                             feed_gap=SPACED, unfit=0.0), tmp_path)
+                                                             unfit=0.0), tmp_path)
     try:
         c.start()
         assert _until(c, lambda: len(c.cycle.records) == 1, 30.0)  # the first grasp pushed it aside
@@ -163,11 +158,11 @@ def test_a_cutting_pushed_aside_by_the_jaws_is_found_again_and_stuck(detector, t
 
 
 def test_the_cell_holds_the_belt_for_a_cutting_it_cannot_reach_in_time_and_none_passes_unpicked(detector, tmp_path):
-    # Cuttings laid closer than the arm takes them: the belt is the buffer, and the cell runs it.
-    # In a row this tight the tips lie beside the next cutting's petiole: grading is not what this is about.
+    # Cuttings laid closer than the arm takes them (2 cm of clear belt between them: one every 2.2 s of running
+    # belt): the belt is the buffer, and the cell runs it.
     cfg = config.load()
-    cfg = replace(cfg, tables={**cfg.tables, "grading": {**cfg.tables["grading"], "enabled": False}})
-    sc = cell.SimConfig(cuttings=4, seed=1, feed_gap=(0.12, 0.12), unfit=0.0)
+    cfg = cfg.with_keys("grading", enabled=False)
+    sc = cell.SimConfig(cuttings=4, seed=1, feed_clear=(0.02, 0.02), unfit=0.0)
     c = cell.TwinRun(cfg, detector, sc, tmp_path)
     stood = []
     try:
@@ -187,7 +182,7 @@ def test_the_cell_holds_the_belt_for_a_cutting_it_cannot_reach_in_time_and_none_
 
 def test_a_cutting_the_cell_refuses_rides_off_the_belt_and_the_report_says_why(detector, tmp_path):
     cfg = config.load()
-    c = cell.TwinRun(cfg, detector, cell.SimConfig(cuttings=2, seed=2, feed_gap=(0.16, 0.16), unfit=0.0), tmp_path)
+    c = cell.TwinRun(cfg, detector, cell.SimConfig(cuttings=2, seed=2, unfit=0.0), tmp_path)
     w = c.world
     first = max(w.on_belt, key=lambda p: p.x)  # the most downstream: laid beyond the pick zone's far side
     w.on_belt[w.on_belt.index(first)] = replace(first, y=first.y + (cfg.belt.pick_y[1] - cfg.belt.pick_y[0]))

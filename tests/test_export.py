@@ -33,7 +33,7 @@ def missed_run(cfg, tmp_path_factory, recorded_twin):
     grasp (a miss), the cell goes for it again and sticks it, then the next."""
     tmp = tmp_path_factory.mktemp("export")
     path = tmp / "line.mcap"
-    sc = sim_cell.SimConfig(cuttings=2, seed=4, nudge_probability=1.0, feed_gap=(0.16, 0.18), unfit=0.0)
+    sc = sim_cell.SimConfig(cuttings=2, seed=4, nudge_probability=1.0, unfit=0.0)
     with recorded_twin(cfg, path, cli.open_detector(None), sc, tmp / "work") as run:
         run.start()
         while not run.cycle.records and run.t < 30.0:

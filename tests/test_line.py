@@ -3,12 +3,11 @@ the grasp on the move. The cell's own parts (detector, tracker, target choice, p
 the twin, the jaws closed by hand on a cutting the belt brings."""
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from app import config, layout
+from app import layout
 from app.cell.values import Grasp
 from app.cli import DEFAULT_WEIGHTS
 from app.perception.belt import BeltTimeline
@@ -20,10 +19,6 @@ from app.sim.world import World, WorldConfig, extent_x
 @pytest.fixture(scope="module")
 def detector():
     return Detector.open(DEFAULT_WEIGHTS)
-
-
-def with_grasp(cfg: config.CellConfig, grasp: str, **motion) -> config.CellConfig:
-    return replace(cfg, tables={**cfg.tables, "motion": {**cfg.tables.get("motion", {}), "grasp": grasp, **motion}})
 
 
 def test_the_ordered_feed_lays_cuttings_singly_with_clear_belt_between(cfg):
@@ -124,7 +119,7 @@ def test_a_stem_the_belt_carries_past_the_closing_jaws_is_missed_unless_the_tool
         cfg, detector, tmp_path):
     # Without the ride: the tool stands where the cutting will be as the valve switches; the jaws take 0.1 s to
     # meet the stem, which the belt has carried 10 mm on by then, past the jaws' 8 mm half-length.
-    line = Line(with_grasp(cfg, "stop"), detector, tmp_path / "a")
+    line = Line(cfg.with_keys("motion", grasp="stop"), detector, tmp_path / "a")
     try:
         line.belt(True)
         line.step(10)
@@ -143,7 +138,7 @@ def test_a_stem_the_belt_carries_past_the_closing_jaws_is_missed_unless_the_tool
         line.close()
     # With it: the approach ends at the belt's speed over the cutting and the tool follows it while the jaws close.
     # The belt holds a target only at the pick zone's end: it runs through this grasp.
-    line = Line(with_grasp(cfg, "track", hold_at=0.95), detector, tmp_path / "b")
+    line = Line(cfg.with_keys("motion", grasp="track", hold_at=0.95), detector, tmp_path / "b")
     try:
         line.belt(True)
         line.step(10)
@@ -163,7 +158,7 @@ def test_a_stem_the_belt_carries_past_the_closing_jaws_is_missed_unless_the_tool
 @pytest.mark.parametrize("running", [True, False])
 def test_a_belt_that_stops_or_starts_under_a_tracked_grasp_is_followed(cfg, detector, tmp_path, running):
     """The belt's valve switches as the tool rides in: the ride follows the belt's ramp as its timeline says."""
-    line = Line(with_grasp(cfg, "track", hold_at=0.95), detector, tmp_path)
+    line = Line(cfg.with_keys("motion", grasp="track", hold_at=0.95), detector, tmp_path)
     try:
         line.belt(True)
         line.step(10)

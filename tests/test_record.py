@@ -197,7 +197,7 @@ def test_a_replay_goes_for_a_missed_cutting_again_as_the_cell_did(cfg, tmp_path)
     det = PixelKeyedDetector()
     rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
     cell = sim_cell.TwinRun(cfg, det, sim_cell.SimConfig(cuttings=2, seed=4, nudge_probability=1.0,
-                                                            feed_gap=(0.16, 0.18), unfit=0.0), tmp_path / "w", sink=rec)
+                                                            unfit=0.0), tmp_path / "w", sink=rec)
     det.watch(cell.camera)
     cell.start()
     try:

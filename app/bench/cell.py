@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
-from dataclasses import replace
 from pathlib import Path
 
 from app import config
@@ -46,7 +45,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
 
     cfg = config.load(config_path)
     if args.grasp:
-        cfg = replace(cfg, tables={**cfg.tables, "motion": {**cfg.tables.get("motion", {}), "grasp": args.grasp}})
+        cfg = cfg.with_keys("motion", grasp=args.grasp)
     det = open_detector(args.weights)
     with tempfile.TemporaryDirectory() as tmp:
         rep = cell.run(cfg, det, cell.SimConfig(cuttings=args.cuttings, seed=args.seed, disordered=args.disordered,
