@@ -181,3 +181,45 @@ def test_a_belt_that_stops_or_starts_under_a_tracked_grasp_is_followed(cfg, dete
         assert line.r.cycle.arm.fault() is None
     finally:
         line.close()
+
+
+def test_a_transfer_from_a_lift_off_on_the_move_rises_no_higher_than_one_from_the_belt(cfg, arm):
+    # A tool that lifted off riding the belt is `lift` above the grasp already: the transfer's lift point counts
+    # it, so the cutting is carried no higher (and no slower) than from a grasp on a standing belt.
+    from app.cell.cycle import Cycle
+    from app.kinematics import ik
+    from app.kinematics.fk import fk
+
+    cyc = Cycle(cfg, arm, None, None, None)
+    t, cc, length = cyc.transfers, cyc.cc, cfg.insertion.grip_to_stem_end
+    grasp = layout.grasp_pose(0.3, layout.pick_zone_points(cfg, 2, 2)[1])
+    up = grasp.copy()
+    up[2, 3] += cc.lift
+    q_g, q_up = ik.ik(arm, grasp), ik.ik(arm, up)
+    for tray_cell in (0, 31):
+        alpha = t.alpha[tray_cell]
+        from_belt = t.waypoints(q_g, tray_cell, length, alpha, 0.0, 1.0)
+        lifted = t.waypoints(q_up, tray_cell, length, alpha, 0.0, 1.0, risen=cc.lift)
+        lift_z = [fk(arm, w[1])[2, 3] for w in (from_belt, lifted)]
+        assert lift_z[1] - up[2, 3] == pytest.approx(0.005) and lift_z[1] < lift_z[0] + 0.006
+        riding, _, _, _ = t.plan(q_up, tray_cell, length, risen=cc.lift)
+        again, _, _, _ = t.plan(q_up, tray_cell, length)  # the lift counted twice, as before
+        assert riding.duration < again.duration
+
+
+def test_a_ridden_approach_past_the_tools_speed_limit_is_refused(arm):
+    # The ride adds the belt's speed to the tool's: a trajectory that stays within the joints' limits but takes
+    # the tool past max_tcp_speed is named, as one past a joint's limit is.
+    from dataclasses import replace
+
+    from app.planning import follow, planner
+
+    q0 = arm.home
+    q1 = q0 + np.radians([40.0, 15.0, -15.0, 0.0, 10.0, 0.0])
+    w = np.array([q0, q0 + (q1 - q0) / 3, q0 + 2 * (q1 - q0) / 3, q1])
+    fast = replace(arm, max_tcp_speed=10.0)
+    within = replace(fast, max_velocity=0.9 * arm.max_velocity, max_acceleration=0.9 * arm.max_acceleration)
+    traj = planner.plan(within, w, "topp").trajectory
+    assert follow.over_limits(fast, traj, 0.004) is None
+    slow = replace(arm, max_tcp_speed=0.05)
+    assert "the tool at" in (follow.over_limits(slow, traj, 0.004) or "")

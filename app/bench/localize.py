@@ -2,13 +2,14 @@
 
 A belt at the given speed carries cuttings (ordered or disordered) through the camera's view; frames at
 10 Hz. Keys: mean_abs_dx_mm, mean_abs_dy_mm, mean_abs_dz_mm (detections paired with the true petiole
-within 10 mm), yaw_err_deg_median, id_switches (a cutting's confirmed track identity changing),
-false_tracks (confirmed tracks that never follow a cutting in view), missed_cuttings (cuttings seen in
-≥ 10 frames whose track was never confirmed), prediction_err_mm_at_1s (every confirmed track predicted one
-second ahead against the truth then, while the petiole is in view), frame_ms (median per frame of localiser
-+ tracker, after the detector); cut_end_err_mm_box and cut_end_err_mm_refined (median, p95: the cut end's
-error along the stem, the detector's box centre and refined, on the same detections), stem_length_err_mm (the
-confirmed tracks' petiole → cut end length when last seen).
+within 10 mm), yaw_err_deg_median, id_switches (CLEAR MOT's: a cutting's confirmed track, kept while it lies
+within 10 mm, changing for another), false_tracks (confirmed tracks that never follow a cutting in view),
+missed_cuttings (cuttings seen in ≥ 10 frames whose track was never confirmed), prediction_err_mm_at_1s
+(every confirmed track predicted one second ahead against the truth then, while the petiole is in view),
+frame_ms (median per frame of localiser + tracker, after the detector); cut_end_err_mm_box and
+cut_end_err_mm_refined (median, p95: the cut end's error along the stem, the detector's box centre and
+refined, on the same detections), stem_length_err_mm (the confirmed tracks' petiole → cut end length when
+last seen).
 """
 
 from __future__ import annotations
@@ -77,8 +78,9 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     end_errs: dict[bool, list[float]] = {False: [], True: []}
     length_errs: dict[int, float] = {}  # per cutting, its confirmed track's length error when last seen
     seen = defaultdict(int)
-    assigned: dict[int, int] = {}
-    switches = 0
+    assigned: dict[int, int] = {}  # per cutting, the confirmed track nearest it last
+    owner: dict[int, int] = {}  # per cutting, its track by CLEAR MOT's rule
+    switches = nearest_changes = 0
     shared_frames = 0
     track_hits: dict[int, int] = defaultdict(int)
     confirmed_tracks: set[int] = set()
@@ -120,13 +122,21 @@ def main(argv: list[str], config_path: str | None = None) -> int:
                 if math.isfinite(o.yaw):
                     tr_yaw = next(x.yaw for x in truths if x.ident == i)
                     yaw_errs.append(abs(math.degrees(math.atan2(math.sin(o.yaw - tr_yaw), math.cos(o.yaw - tr_yaw)))))
-        near_count: dict[int, int] = defaultdict(int)
+        near: dict[int, list[tuple[float, int]]] = defaultdict(list)  # per cutting, the tracks within 10 mm
         for s in tracks:
             if s.confirmed and not s.misses:
                 for i, xyz in on_view.items():
-                    if np.linalg.norm(s.xy - xyz[:2]) < 0.010:
-                        near_count[i] += 1
-        shared_frames += any(n > 1 for n in near_count.values())
+                    d = float(np.linalg.norm(s.xy - xyz[:2]))
+                    if d < 0.010:
+                        near[i].append((d, s.ident))
+        shared_frames += any(len(n) > 1 for n in near.values())
+        # CLEAR MOT: a cutting keeps its track while that track still lies within 10 mm of it; a switch is its
+        # track changing for another.
+        for i, cands in near.items():
+            if owner.get(i) in {k for _, k in cands}:
+                continue
+            switches += i in owner
+            owner[i] = min(cands)[1]
         for s in tracks:
             if not s.confirmed or s.misses:
                 continue
@@ -138,7 +148,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
                     track_hits[s.ident] += 1
                     cutting_confirmed.add(i)
                     if i in assigned and assigned[i] != s.ident:
-                        switches += 1
+                        nearest_changes += 1
                     assigned[i] = s.ident
                     tr = next((x for x in truths if x.ident == i), None)
                     if tr is not None and math.isfinite(s.stem_length):
@@ -156,6 +166,9 @@ def main(argv: list[str], config_path: str | None = None) -> int:
         "mean_abs_dz_mm": 1000 * float(errs[:, 2].mean()) if len(errs) else None,
         "yaw_err_deg_median": statistics.median(yaw_errs) if yaw_errs else None,
         "id_switches": switches,
+        # the cutting's nearest confirmed track changing (what id_switches counted before #33): two tracks near one
+        # petiole (a neighbour's leaf junction lying on it) alternate as nearest from frame to frame
+        "nearest_track_changes": nearest_changes,
         "false_tracks": len([i for i in confirmed_tracks if track_hits[i] == 0]),
         "missed_cuttings": len([i for i, n in seen.items() if n >= 10 and i not in cutting_confirmed]),
         "prediction_err_mm_at_1s": 1000 * statistics.mean(pred_err) if pred_err else None,

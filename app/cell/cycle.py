@@ -171,6 +171,7 @@ class Cycle:
         self._cur_lb_from: np.ndarray | None = None
         # The transfer's candidates, ranked while the arm goes for the cutting: for (cell, alpha, stem length).
         self._ranked: Ranked | None = None
+        self._risen = 0.0  # m above the grasp the approach playing ends (a lift-off on the move): the transfer's start
         self.waiting = ""
 
     @property
@@ -250,7 +251,7 @@ class Cycle:
                  ) -> tuple[JointTrajectory, float, float, float] | None:
         """The fastest clear transfer from q into tray cell `cell` (app.cell.transfer): (trajectory, compute s,
         inclination, turn), or None; the ranking made while the arm went for this cutting is used when it fits."""
-        return self.transfers.plan(q, cell, stem_length, self._ranked)
+        return self.transfers.plan(q, cell, stem_length, self._ranked, self._risen)
 
     def _go(self, traj: JointTrajectory, now: float) -> None:
         """Play traj now, or once the trajectory playing has ended (it ends where traj starts)."""
@@ -427,12 +428,13 @@ class Cycle:
         self._meet_at = now + self.model_period + nxt.meet
         if nxt.ride is not None:  # the belt's timeline is final until the jaws hold the stem
             self.belt.fixed = nxt.ride[1]
+        self._risen = self.cc.lift if nxt.ride is not None else 0.0
         # While the arm goes for it: the turns into its cell, ranked from where the jaws will close.
         t0 = time.perf_counter()
         alpha = self.transfers.alpha[cell]
         self._ranked = ((cell, alpha, nxt.stem_length),
                         self.transfers.rank(nxt.traj.sample(nxt.traj.duration)[0], cell, nxt.stem_length, alpha,
-                                            bend=self.targets.quiet(self.belt, now)))
+                                            bend=self.targets.quiet(self.belt, now), risen=self._risen))
         self._cur.rank_s = time.perf_counter() - t0
         self.phase = Phase.APPROACH
         self.sink.target(now, {"track": t.ident, "cell": cell, "xyz": nxt.xyz.tolist(), "yaw": float(t.yaw),

@@ -93,7 +93,8 @@ class Targets:
         self.model = motion.model
         # An approach that rides the belt at its end is planned within a share of the joints' limits and the TCP's
         # less the belt's speed: the ride's own motion comes on top. The ridden trajectory is checked against the
-        # limits themselves, and planned again within the next share where it goes past them.
+        # limits themselves, and planned again within the next share where it goes past them. (Within the limits
+        # themselves it went past them nearly always: the time-optimal approach brakes at them as the ride begins.)
         m = self.model
         self.ride_motions = [Motion(replace(m, max_velocity=k * m.max_velocity, max_acceleration=k * m.max_acceleration,
                                             max_tcp_speed=max(0.05, m.max_tcp_speed - cfg.belt.speed)),

@@ -29,6 +29,9 @@ TURNS = np.radians(np.arange(-90.0, 91.0, 10.0))
 RANKED = 3  # clear candidates kept; the first is nearly always planned clear from where the jaws closed
 # m: turns ranked for a stem this much longer or shorter still rank the same (the jaws know it better once closed)
 RANKED_LENGTH = 0.005
+# m the lift point lies at least above where the transfer starts: a tool that lifted off riding the belt
+# (grasp = "track") is most of the way up already
+MIN_RISE = 0.005
 
 # (cell, inclination, stem length) the ranking was made for, and its (turn, clearance, bend) candidates, best first.
 Ranked = tuple[tuple[int, float, float], list[tuple[float, float, np.ndarray | None]]]
@@ -68,19 +71,20 @@ class Transfers:
 
     # Planning.
     def waypoints(self, q: np.ndarray, cell: int, stem_length: float, alpha: float, turn: float,
-                            clear: float) -> np.ndarray:
-        """Grasp → lift → above the cell → inserted, the via points `clear` times the configured heights."""
+                  clear: float, risen: float = 0.0) -> np.ndarray:
+        """Grasp → lift → above the cell → inserted, the via points `clear` times the configured heights; `risen`:
+        m the tool at q is above the grasp already (a lift-off on the move), which the lift point counts."""
         c, cell_xyz = self.cc, self._cells[cell]
         lift_pose = fk(self.model, q)
-        lift_pose[:3, 3] += np.array([0.0, 0.0, c.lift * clear])
+        lift_pose[:3, 3] += np.array([0.0, 0.0, max(MIN_RISE, c.lift * clear - risen)])
         above = _insertion_pose(self.cfg, cell_xyz, stem_length, alpha, c.approach * clear, turn)
         ins = _insertion_pose(self.cfg, cell_xyz, stem_length, alpha, 0.0, turn)
         q_l = self.motion.q(lift_pose, q)
         q_a = self.motion.q(above, q_l)
         return np.array([q, q_l, q_a, self.motion.q(ins, q_a)])
 
-    def rank(self, q: np.ndarray, cell: int, stem_length: float, alpha: float, bend: bool = False
-             ) -> list[tuple[float, float, np.ndarray | None]]:
+    def rank(self, q: np.ndarray, cell: int, stem_length: float, alpha: float, bend: bool = False,
+             risen: float = 0.0) -> list[tuple[float, float, np.ndarray | None]]:
         """The first few (turn, clearance, bend) candidates for the transfer from q into the cell at inclination
         alpha, fastest first, whose path (timed roughly) stays clear of the cell; with `bend`, the first's path
         bent as gets there soonest (topp.bend, about a tenth of a second: while the arm goes for the cutting)."""
@@ -91,7 +95,7 @@ class Transfers:
             for clear in CLEARANCES:
                 try:
                     rough = topp.rough(self.model, self.waypoints(q, cell, stem_length, alpha,
-                                                                            float(turn), clear))
+                                                                  float(turn), clear, risen))
                 except PlanningError:  # out of reach or limits, or a path that stalls
                     continue
                 timed.append((rough.duration, float(turn), clear, rough))
@@ -106,10 +110,10 @@ class Transfers:
                 break
         if bend and out:
             turn, clear, _ = out[0]
-            out[0] = (turn, clear, self.motion.bend(self.waypoints(q, cell, stem_length, alpha, turn, clear)))
+            out[0] = (turn, clear, self.motion.bend(self.waypoints(q, cell, stem_length, alpha, turn, clear, risen)))
         return out
 
-    def plan(self, q: np.ndarray, cell: int, stem_length: float, ranked: Ranked | None = None
+    def plan(self, q: np.ndarray, cell: int, stem_length: float, ranked: Ranked | None = None, risen: float = 0.0
              ) -> tuple[JointTrajectory, float, float, float] | None:
         """The fastest clear transfer found from q into tray cell `cell`: (trajectory, compute s, inclination,
         turn), or None. The cell's inclination first, less steep where that touches; at each, the turns as
@@ -118,7 +122,7 @@ class Transfers:
         for alpha in self.alphas_from(self.alpha[cell]):
             same = (ranked is not None and ranked[0][:2] == (cell, alpha)
                     and abs(ranked[0][2] - stem_length) <= RANKED_LENGTH)
-            turns = ranked[1] if same else self.rank(q, cell, stem_length, alpha)
+            turns = ranked[1] if same else self.rank(q, cell, stem_length, alpha, risen=risen)
             tries = [(t, c, False, b) for t, c, b in turns]
             if self.motion.clear([_insertion_pose(self.cfg, self._cells[cell], stem_length, alpha, 0.0)], q):
                 last = CLEARANCES[-1]
@@ -126,7 +130,7 @@ class Transfers:
                           if not any((t, k) == (0.0, c) for t, k, _ in turns) or c == last]
             for turn, clear, fallback, bend in tries:
                 try:
-                    w = self.waypoints(q, cell, stem_length, alpha, turn, clear)
+                    w = self.waypoints(q, cell, stem_length, alpha, turn, clear, risen)
                     traj, ps = self.motion.plan(w, fallback=fallback, bend=bend)
                     return traj, ps, alpha, turn
                 except PlanningError as e:  # a Collision, IK out of reach or limits, or no planner reaching it

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from app.kinematics import ik
-from app.kinematics.fk import fk
+from app.kinematics.fk import fk, fk_batch
 from app.kinematics.model import ArmModel
 from app.perception.belt import BeltTimeline
 from app.planning.trajectory import JointTrajectory
@@ -132,7 +132,7 @@ def offset_at(rider: Ride, window: tuple[float, float, float, float], at: float)
 
 def over_limits(model: ArmModel, traj: JointTrajectory, period: float, share: float = 0.98) -> str | None:
     """What of traj, streamed at `period`, goes past `share` of a joint's velocity or acceleration limit (the
-    real-time core refuses a setpoint past either), or None."""
+    real-time core refuses a setpoint past either) or past the TCP's speed limit, or None."""
     t = np.append(np.arange(0.0, traj.duration, period), traj.duration + np.arange(1, 3) * period)
     q = traj.sample_many(t)[0]
     step = np.abs(np.diff(q, axis=0)).max(axis=0) / (model.max_velocity * period)
@@ -141,4 +141,7 @@ def over_limits(model: ArmModel, traj: JointTrajectory, period: float, share: fl
         j = int(np.argmax(ratio))
         if ratio[j] > share:
             return f"joint {j + 1} at {ratio[j]:.0%} of its {name} limit"
+    tcp = np.linalg.norm(np.diff(fk_batch(model, q)[:, :3, 3], axis=0), axis=1).max() / period
+    if tcp > model.max_tcp_speed * (1 + 1e-6):
+        return f"the tool at {tcp:.3f} m/s, past its limit of {model.max_tcp_speed} m/s"
     return None
