@@ -3,13 +3,13 @@
 A belt at the given speed carries cuttings (ordered or disordered) through the camera's view; frames at
 10 Hz. Keys: mean_abs_dx_mm, mean_abs_dy_mm, mean_abs_dz_mm (detections paired with the true petiole
 within 10 mm), yaw_err_deg_median, id_switches (CLEAR MOT's: a cutting's confirmed track, kept while it lies
-within 10 mm, changing for another), false_tracks (confirmed tracks that never follow a cutting in view),
-missed_cuttings (cuttings seen in ≥ 10 frames whose track was never confirmed), prediction_err_mm_at_1s
-(every confirmed track predicted one second ahead against the truth then, while the petiole is in view),
-frame_ms (median per frame of localiser + tracker, after the detector); cut_end_err_mm_box and
-cut_end_err_mm_refined (median, p95: the cut end's error along the stem, the detector's box centre and
-refined, on the same detections), stem_length_err_mm (the confirmed tracks' petiole → cut end length when
-last seen).
+within 10 mm, predicted through frames without its detection, changing for another), false_tracks
+(confirmed tracks that never follow a cutting in view), missed_cuttings (cuttings seen in ≥ 10 frames whose
+track was never confirmed), prediction_err_mm_at_1s (every confirmed track predicted one second ahead
+against the truth then, while the petiole is in view), frame_ms (median per frame of localiser + tracker,
+after the detector); cut_end_err_mm_box and cut_end_err_mm_refined (median, p95: the cut end's error along
+the stem, the detector's box centre and refined, on the same detections), stem_length_err_mm (the confirmed
+tracks' petiole → cut end length when last seen).
 """
 
 from __future__ import annotations
@@ -81,6 +81,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     assigned: dict[int, int] = {}  # per cutting, the confirmed track nearest it last
     owner: dict[int, int] = {}  # per cutting, its track by CLEAR MOT's rule
     switches = nearest_changes = 0
+    switch_causes: dict[str, int] = defaultdict(int)
     shared_frames = 0
     track_hits: dict[int, int] = defaultdict(int)
     confirmed_tracks: set[int] = set()
@@ -130,12 +131,18 @@ def main(argv: list[str], config_path: str | None = None) -> int:
                     if d < 0.010:
                         near[i].append((d, s.ident))
         shared_frames += any(len(n) > 1 for n in near.values())
-        # CLEAR MOT: a cutting keeps its track while that track still lies within 10 mm of it; a switch is its
-        # track changing for another.
+        # CLEAR MOT: a cutting keeps its track while that track still lies within 10 mm of it, predicted through a
+        # frame without its detection (misses > 0: the tracker holds the same identity); a switch is its track
+        # changing for another.
+        held = {s.ident: s.xy for s in tracks if s.confirmed}
         for i, cands in near.items():
-            if owner.get(i) in {k for _, k in cands}:
+            if i in owner and owner[i] in held and np.linalg.norm(held[owner[i]] - on_view[i][:2]) < 0.010:
                 continue
-            switches += i in owner
+            if i in owner:
+                switches += 1
+                # why the cutting's track gave way: deleted (lost), or still held but more than 10 mm off the
+                # petiole (drifted, toward another it was confused with)
+                switch_causes["drifted" if owner[i] in held else "lost"] += 1
             owner[i] = min(cands)[1]
         for s in tracks:
             if not s.confirmed or s.misses:
@@ -166,8 +173,9 @@ def main(argv: list[str], config_path: str | None = None) -> int:
         "mean_abs_dz_mm": 1000 * float(errs[:, 2].mean()) if len(errs) else None,
         "yaw_err_deg_median": statistics.median(yaw_errs) if yaw_errs else None,
         "id_switches": switches,
+        "id_switches_by_cause": dict(switch_causes),
         # the cutting's nearest confirmed track changing (what id_switches counted before #33): two tracks near one
-        # petiole (a neighbour's leaf junction lying on it) alternate as nearest from frame to frame
+        # petiole alternate as nearest from frame to frame
         "nearest_track_changes": nearest_changes,
         "false_tracks": len([i for i in confirmed_tracks if track_hits[i] == 0]),
         "missed_cuttings": len([i for i, n in seen.items() if n >= 10 and i not in cutting_confirmed]),
