@@ -114,9 +114,9 @@ def test_a_sim_recording_opens_with_foxglove_schemas_and_valid_crcs(sim_recordin
     assert {c["outcome"] for c in cuttings} <= {"planted", "rejected"}
     assert {"cell.toml", "camera.yaml", "handeye.yaml"} <= set(d["attachments"])
     assert d["metadata"]["detector"]["sha256"] == sha256(cli.DEFAULT_WEIGHTS)
-    # Every frame the cell saw is in the file or counted as dropped (lockstep outruns a writer on a busy machine).
-    assert d["recorder"]["frames_written"] == d["topics"][topics.COLOUR]["count"]
-    assert d["recorder"]["frames_written"] + d["recorder"]["frames_dropped"] == det.frames
+    # Every frame the cell saw is in the file: on the twin's simulated clock the cell waits for the disk.
+    assert d["recorder"]["frames_written"] == d["topics"][topics.COLOUR]["count"] == det.frames
+    assert d["recorder"]["frames_dropped"] == 0
 
 
 def test_a_cut_copy_gives_every_message_before_its_last_chunk(sim_recording, tmp_path):
@@ -283,6 +283,33 @@ def test_a_slow_disk_drops_frames_first_counts_them_and_keeps_every_event(cfg, t
         assert d["topics"][t]["count"] == n
     assert d["recorder"]["frames_dropped"] == rec.frames_dropped
     assert d["metadata"]["recorder"]["frames_dropped"] == str(rec.frames_dropped)
+
+
+class SlowerDisk(io.FileIO):
+    def write(self, b):
+        time.sleep(0.25)  # slower than the twin makes a frame
+        return super().write(b)
+
+
+def test_a_twin_in_lockstep_waits_for_a_slow_disk_and_its_recording_keeps_every_frame(cfg, tmp_path):
+    # No deadline is real on a simulated clock, and a replay that compares tracks needs every frame the cell saw.
+    path = tmp_path / "slow-twin.mcap"
+    cam, T, _ = _frames(cfg, 1)
+    settings = RecordingSettings(frame_queue=1, colour="jpeg", chunk_bytes=1024)  # a chunk, a slow write, a frame
+    rec = Recorder(path, camera=cam, T_base_camera=T, settings=settings, opener=lambda p: SlowerDisk(p, "wb"))
+    det = PixelKeyedDetector()
+    run = sim_cell.TwinRun(cfg, det, sim_cell.SimConfig(cuttings=1, seed=0), tmp_path / "w", sink=rec)
+    det.watch(run.camera)
+    try:
+        run.start()
+        while run.t < 3.0:
+            run.step()
+    finally:
+        run.close()
+        rec.close()
+    assert det.frames > 10
+    assert rec.frames_dropped == 0 and rec.frames_written == det.frames
+    assert reader.info(path)["topics"][topics.COLOUR]["count"] == det.frames
 
 
 def test_files_roll_over_by_size_each_readable_on_its_own(cfg, tmp_path):

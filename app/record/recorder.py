@@ -3,8 +3,9 @@
 The cell's threads only append to queues and return. Frames wait in a short queue of their own: when the
 disk falls behind, a frame that finds it full is dropped and counted. Events (detections, tracks, valves,
 targets, cutting records, states) always go in; joint samples, which come at the control rate, are the
-only other thing dropped, and only when the backlog is past `max_backlog` (counted too). The counts are
-written as they change (/recorder/stats) and again at close.
+only other thing dropped, and only when the backlog is past `max_backlog` (counted too). On a simulated
+clock (the twin in lockstep) the caller waits for room instead: no deadline is real there, and a replay
+needs every frame. The counts are written as they change (/recorder/stats) and again at close.
 
 Encoding (PNG or JPEG), conversion to messages and compression all happen on the recorder's thread.
 Colour is PNG by default: lossless, so a replay gives the detector the very pixels it saw.
@@ -118,6 +119,7 @@ class Recorder:
         self._events: deque = deque()
         self._frames: deque = deque()
         self._closing = self._closed = False
+        self._hold = False  # simulated_clock(): wait for room, never drop
         self._stream: IO[bytes] | None = None
         self._writer: McapWriter | None = None
         self._open_file()  # a directory that cannot be written fails here, not on the thread
@@ -134,15 +136,25 @@ class Recorder:
     def _put(self, item: tuple) -> None:
         with self._cond:
             self._events.append(item)
-            self._cond.notify()
+            self._cond.notify_all()
+
+    def simulated_clock(self) -> None:
+        self._hold = True
+
+    def _room(self, full: Callable[[], bool]) -> bool:
+        """Under the condition: whether there is room, after waiting for it on a simulated clock (while the
+        recorder's thread lives: a thread that has gone cannot make room)."""
+        while self._hold and full() and not self._closing and self._thread.is_alive():
+            self._cond.wait(0.5)
+        return not full()
 
     def frame(self, frame: Frame) -> None:
         with self._cond:
-            if len(self._frames) >= self.settings.frame_queue or self._closing:
+            if not self._room(lambda: len(self._frames) >= self.settings.frame_queue) or self._closing:
                 self.frames_dropped += 1
                 return
             self._frames.append(frame)  # a Frame is immutable: no copy
-            self._cond.notify()
+            self._cond.notify_all()
 
     def detections(self, stamp: float, seq: int, detections: list) -> None:
         self._put(("detections", stamp, seq, list(detections)))
@@ -155,11 +167,11 @@ class Recorder:
 
     def joints(self, stamp: float, q_command: np.ndarray, q_actual: np.ndarray) -> None:
         with self._cond:
-            if len(self._events) >= self.settings.max_backlog:
+            if not self._room(lambda: len(self._events) >= self.settings.max_backlog):
                 self.joints_dropped += 1
                 return
             self._events.append(("joints", stamp, np.array(q_command, dtype=float), np.array(q_actual, dtype=float)))
-            self._cond.notify()
+            self._cond.notify_all()
 
     def valves(self, stamp: float, outputs: dict[str, bool]) -> None:
         self._put(("valves", stamp, dict(outputs)))
@@ -182,7 +194,7 @@ class Recorder:
             if self._closed:
                 return
             self._closing = True
-            self._cond.notify()
+            self._cond.notify_all()
         self._thread.join()
         self._stop_flush.set()
         self._flusher.join()
@@ -201,6 +213,7 @@ class Recorder:
                 self._events.clear()
                 frame = self._frames.popleft() if self._frames else None
                 done = self._closing and not events and frame is None
+                self._cond.notify_all()  # room for a caller held by simulated_clock()
             if self.error is None:
                 try:
                     encoded = self._encode(frame) if frame is not None else None  # the slow part: no lock

@@ -39,6 +39,10 @@ class Sink(Protocol):
     def truth(self, stamp: float, seq: int, truths: list) -> None:
         """The twin's only: where its cuttings truly lie in frame `seq` (app.sim.render.Truth list)."""
 
+    def simulated_clock(self) -> None:
+        """The cell runs on a simulated clock (the twin in lockstep): no deadline is real, so the sink may hold
+        the caller rather than lose what it is handed."""
+
     def close(self) -> None: ...
 
 
@@ -85,6 +89,9 @@ class NullSink:
         pass
 
     def truth(self, stamp: float, seq: int, truths: list) -> None:
+        pass
+
+    def simulated_clock(self) -> None:
         pass
 
     def close(self) -> None:

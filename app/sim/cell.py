@@ -76,6 +76,7 @@ class TwinRun:
         self.camera = self.plant.source
         if sink is not None and not threaded:  # the recording holds the truth of every frame, a labeller's answer
             self.camera.truth_sink = sink
+            sink.simulated_clock()
         try:
             if fresh:
                 fresh_book(workdir)
