@@ -12,7 +12,7 @@ from app.cell.values import Grasp
 from app.cli import DEFAULT_WEIGHTS
 from app.perception.belt import BeltTimeline
 from app.perception.detector import Detector
-from app.sim import cell
+from app.sim import cell, cuttings
 from app.sim.world import World, WorldConfig, extent_x
 
 
@@ -36,6 +36,17 @@ def test_the_ordered_feed_lays_cuttings_singly_with_clear_belt_between(cfg):
     gaps = [a[0] - b[1] for a, b in zip(laid, laid[1:], strict=False)]
     assert min(gaps) >= 0.02 - 1e-9 and max(gaps) <= 0.08 + 0.005  # a lay goes down within a step's travel
     assert w.unfit == {}  # none touches another: no crossing by chance
+
+
+def test_the_twins_cuttings_stand_as_tall_as_the_papers():
+    # Table 1: plant height 16.1 cm (σ from the 50 samples' spread), measured as a plant's height is: from the
+    # cut end to the tips of the top leaves. The feed's pitch along the belt follows from it.
+    rng = np.random.default_rng(11)
+    tall = []
+    for _ in range(400):
+        c = cuttings.sample(rng)
+        tall.append(max(float(p.poly[:, 0].max()) for p in c.parts if p.kind != "root"))
+    assert np.mean(tall) == pytest.approx(0.161, abs=0.002) and np.std(tall) < 0.012
 
 
 def test_the_feed_outpaces_the_arm_and_the_report_says_by_how_much(cfg):
@@ -163,7 +174,9 @@ def test_a_belt_that_stops_or_starts_under_a_tracked_grasp_is_followed(cfg, dete
         line.belt(True)
         line.step(10)
         c = line.target()
-        if not running:  # stopped, to start again as the tool comes down
+        if not running:  # stopped in the pick zone, to start again as the tool comes down
+            while line.r.tracker.predict(c.track.ident, line.now).xy[0] < cfg.belt.pick_x[0] + 0.03:
+                line.step()
             line.belt(False)
             line.step(100)
             c = line.target()

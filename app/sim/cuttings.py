@@ -132,10 +132,10 @@ PAPER = Variety()
 
 
 def sample(rng: np.random.Generator, unfit: str = "", variety: Variety = PAPER) -> Cutting:
-    """One cutting with the paper's spread: height ~16 cm, stem section D 6.4 mm, d 4.8 mm (times the variety's
-    stem_scale); or an unfit one: "short" or "long" between petiole and cut end, or "broken" between them (the
-    lower piece turned)."""
-    length = float(np.clip(rng.normal(0.161, 0.009), 0.13, 0.19))
+    """One cutting with the paper's spread: plant height ~16 cm (cut end to the top leaves' tips), stem section
+    D 6.4 mm, d 4.8 mm (times the variety's stem_scale); or an unfit one: "short" or "long" between petiole and
+    cut end, or "broken" between them (the lower piece turned)."""
+    height = float(np.clip(rng.normal(0.161, 0.009), 0.13, 0.19))
     D = float(np.clip(rng.normal(0.006425, 0.0004), 0.0052, 0.0076)) * variety.stem_scale
     d = float(np.clip(rng.normal(0.004799, 0.0003), 0.0040, 0.0058)) * variety.stem_scale
     petiole = float(np.clip(rng.normal(0.040, 0.003), 0.032, 0.048))
@@ -155,12 +155,38 @@ def sample(rng: np.random.Generator, unfit: str = "", variety: Variety = PAPER) 
         w = rng.uniform(0.0006, 0.0012)
         parts.append(Part(_leaf(np.array([0.0, rng.normal(0, D / 4)]), ang, ln, w, 6), 0.0006,
                           tuple(np.clip(rng.normal([200, 190, 160], 12), 0, 255)), "root", thin=True))
+    if unfit == "broken":  # where and how far, drawn before the leaves (the draws in the order they always came)
+        at = petiole * float(rng.uniform(*BREAK_AT))
+        angle = float(rng.uniform(*BREAK_ANGLE)) * float(rng.choice([-1.0, 1.0]))
+    # Nodes: the petiole, then 3–4 more towards the tip, closer together. Plant height is measured from the cut
+    # end to the tip of the top leaves, so the stem ends short of it: where the highest leaf tip meets `height`.
+    pairs = int(rng.integers(4, 6))
+    gaps = np.sort(rng.uniform(0.0, 1.0, pairs - 1))[::-1]
+    share = np.concatenate([[0.0], np.cumsum(gaps) / gaps.sum()])  # of the stem from the petiole to the top node
+    leaves = []  # (node, angle, length, width, side, colour, height above the belt; negative: under the stem)
+    for k in range(pairs):
+        frac = k / max(pairs - 1, 1)
+        ln = rng.uniform(0.045, 0.075) * (1.0 - 0.45 * frac)
+        w = rng.uniform(0.006, 0.009) * (1.0 - 0.3 * frac)
+        for side in (1.0, -1.0):
+            ang = side * rng.uniform(0.25, 0.65)
+            rgb = _shade(tuple(green), rng.uniform(0.85, 1.1))
+            # Sometimes a leaf of the lowest pair folds back over the petiole.
+            if k == 0 and rng.random() < 0.12:
+                leaves.append((k, side * rng.uniform(2.2, 2.9), ln * 0.7, w, side, rgb, d + 0.0012))
+            elif rng.random() < 0.25:
+                leaves.append((k, ang, ln, w, side, rgb, d + 0.0008))
+            else:
+                leaves.append((k, ang, ln, w, side, rgb, -d * rng.uniform(0.3, 0.8)))
+    top = 0.012  # the top node below the stem's tip
+    # A leaf's tip at node k: petiole + (length − top − petiole)·share[k] + its reach along u; the least length
+    # that takes any tip to `height` (the top node's share is 1, so one always does).
+    length = min(petiole + (height - ln * math.cos(ang) - petiole) / share[k] + top
+                 for k, ang, ln, *_ in leaves if share[k] > 0)
     # The stem: a flat strip of width D from the cut end to the tip, tapering slightly; a broken one in two, its
     # lower piece (with the roots) turned about the break.
     cut_end = (0.0, 0.0)
     if unfit == "broken":
-        at = petiole * float(rng.uniform(*BREAK_AT))
-        angle = float(rng.uniform(*BREAK_ANGLE)) * float(rng.choice([-1.0, 1.0]))
         pivot = np.array([at, 0.0])
         parts = [replace(p, poly=_turn(p.poly, pivot, angle)) for p in parts]
         lower = np.array([[0.0, D / 2], [at + D / 2, D / 2], [at + D / 2, -D / 2], [0.0, -D / 2]])
@@ -172,27 +198,14 @@ def sample(rng: np.random.Generator, unfit: str = "", variety: Variety = PAPER) 
     half = np.array([D / 2, D / 2 * 0.7])
     stem = np.concatenate([np.stack([u, half], 1), np.stack([u[::-1], -half[::-1]], 1)])
     stem_part = Part(stem, d, stem_rgb, "stem")
-    # Nodes: the petiole, then 3–4 more towards the tip, closer together.
-    pairs = int(rng.integers(4, 6))
-    gaps = np.sort(rng.uniform(0.0, 1.0, pairs - 1))[::-1]
-    nodes = petiole + (length - 0.012 - petiole) * np.concatenate([[0.0], np.cumsum(gaps) / gaps.sum()])
+    nodes = petiole + (length - top - petiole) * share
     leaves_below, leaves_above = [], []
-    for k, node in enumerate(nodes):
-        frac = k / max(pairs - 1, 1)
-        ln = rng.uniform(0.045, 0.075) * (1.0 - 0.45 * frac)
-        w = rng.uniform(0.006, 0.009) * (1.0 - 0.3 * frac)
-        for side in (1.0, -1.0):
-            ang = side * rng.uniform(0.25, 0.65)
-            rgb = _shade(tuple(green), rng.uniform(0.85, 1.1))
-            poly = _leaf(np.array([node, side * D * 0.3]), ang, ln, w)
-            # Sometimes a leaf of the lowest pair folds back over the petiole.
-            if k == 0 and rng.random() < 0.12:
-                poly = _leaf(np.array([node, side * D * 0.3]), side * rng.uniform(2.2, 2.9), ln * 0.7, w)
-                leaves_above.append(Part(poly, d + 0.0012, rgb, "leaf", thin=True))
-            elif rng.random() < 0.25:
-                leaves_above.append(Part(poly, d + 0.0008, rgb, "leaf", thin=True))
-            else:
-                leaves_below.append(Part(poly, d * rng.uniform(0.3, 0.8), rgb, "leaf", thin=True))
+    for k, ang, ln, w, side, rgb, h in leaves:
+        poly = _leaf(np.array([nodes[k], side * D * 0.3]), ang, ln, w)
+        if h < 0:
+            leaves_below.append(Part(poly, -h, rgb, "leaf", thin=True))
+        else:
+            leaves_above.append(Part(poly, h, rgb, "leaf", thin=True))
     parts.extend(leaves_below)
     parts.append(stem_part)
     parts.extend(leaves_above)
