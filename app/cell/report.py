@@ -93,7 +93,8 @@ def figures(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, 
     cell_err = [r["depth_cell_m"] - cfg.insertion.depth for r in results if "depth_cell_m" in r]
     vert_ok = [stuck_r["vertical_ok"] for stuck_r in results]
     damaged = [stuck_r["damaged"] for stuck_r in results]
-    grasp_err = np.array([[abs(a) for a in r["grasp_error"]] for r in results]) if results else np.zeros((0, 3))
+    signed = np.array([r["grasp_error"] for r in results], dtype=float).reshape(-1, 3)
+    grasp_err = np.abs(signed)
     lb = [r.lower_bound_s for r in done if math.isfinite(r.lower_bound_s)]
     lb_joint = [r.lower_bound_joint_s for r in done if math.isfinite(r.lower_bound_joint_s)]
     # Insertion error: where the cut end went against the nearest cell centre at the configured depth.
@@ -114,6 +115,10 @@ def figures(records: list[CuttingRecord], results: list[dict], cfg: CellConfig, 
         "other_s": cycle_s - (float(np.mean(grasp_s)) + float(np.mean(insert_s))) if grasp_s else math.nan,
         "grasp_err_mm": {k: 1000 * float(grasp_err[:, i].mean()) if len(grasp_err) else math.nan
                          for i, k in enumerate("xyz")},
+        # The mean with its sign: a bias (the camera's calibration, the detector's box against the petiole)
+        # beside the scatter
+        "grasp_bias_mm": {k: 1000 * float(signed[:, i].mean()) if len(signed) else math.nan
+                          for i, k in enumerate("xyz")},
         "insert_err_mm": {k: 1000 * float(ins_err[:, i].mean()) if len(ins_err) else math.nan
                           for i, k in enumerate("xyz")},
         "depth_ok_pct": 100.0 * float(np.mean(depth_ok)) if depth_ok else math.nan,
