@@ -32,6 +32,8 @@ def test_a_short_run_sticks_its_cuttings(short_run):
     assert rep["handled"] == 2 and rep["planted"] >= 1
     assert rep["depth_ok_pct"] == 100.0 and rep["vertical_ok_pct"] == 100.0
     assert max(rep["grasp_err_mm"].values()) < 3.0  # within the jaws' margin
+    # the bias lies within the scatter it is the mean of
+    assert all(abs(rep["grasp_bias_mm"][k]) <= rep["grasp_err_mm"][k] + 1e-9 for k in "xyz")
     assert 0 < rep["lower_bound_s"] < rep["cycle_s"]
     for key in ("cycle_s", "grasp_s", "insert_s", "other_s", "grasp_err_mm", "insert_err_mm", "depth_ok_pct",
                 "vertical_ok_pct", "missed_pct", "damage_pct", "per_hour", "lower_bound_s", "planted"):

@@ -1,5 +1,6 @@
 """What every stage of the cell hands to the recorder. The cell calls a Sink; the recorder (MCAP) is one,
-NullSink (no recording) another. Calls must return at once: a recorder queues and writes on its own thread."""
+NullSink (no recording) another. Calls must return at once: a recorder queues and writes on its own thread
+(on a simulated clock only, told by simulated_clock(), it may hold the caller rather than drop)."""
 
 from __future__ import annotations
 
