@@ -27,6 +27,8 @@ ROWS = [
     ("grasp error |ΔX| (mm)", "grasp_err_mm", "x"),
     ("grasp error |ΔY| (mm)", "grasp_err_mm", "y"),
     ("grasp error |ΔZ| (mm)", "grasp_err_mm", "z"),
+    ("  its mean, signed: ΔX (mm)", "grasp_bias_mm", "x"),
+    ("  its mean, signed: ΔY (mm)", "grasp_bias_mm", "y"),
     ("insertion error |ΔX| (mm)", "insert_err_mm", "x"),
     ("insertion error |ΔY| (mm)", "insert_err_mm", "y"),
     ("insertion error |ΔZ| (mm)", "insert_err_mm", "z"),

@@ -74,10 +74,10 @@ class TwinRun:
         self.plant = TwinProcess(cfg, sc) if threaded else TwinPlant(cfg, sc)
         self.world = getattr(self.plant, "world", None)  # lockstep only: tests may change it as it runs
         self.camera = self.plant.source
-        if sink is not None and not threaded:  # the recording holds the truth of every frame, a labeller's answer
-            self.camera.truth_sink = sink
-            sink.simulated_clock()
         try:
+            if sink is not None and not threaded:  # the recording holds the truth of every frame, a labeller's answer
+                self.camera.truth_sink = sink
+                sink.simulated_clock()
             if fresh:
                 fresh_book(workdir)
             self.cell = Cell(cfg, twin_parts(self.plant), detector, calib or shipped_calibration(), workdir, sink)
