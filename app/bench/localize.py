@@ -9,7 +9,9 @@ track was never confirmed), prediction_err_mm_at_1s (every confirmed track predi
 against the truth then, while the petiole is in view), frame_ms (median per frame of localiser + tracker,
 after the detector); cut_end_err_mm_box and cut_end_err_mm_refined (median, p95: the cut end's error along
 the stem, the detector's box centre and refined, on the same detections), stem_length_err_mm (the confirmed
-tracks' petiole → cut end length when last seen).
+tracks' petiole → cut end length when last seen); petiole_bias_mm (the signed mean of the petioles' x, y errors)
+and petiole_sight_mm (the height above the stem's axis that the detector's petiole pixels look at, fitted over
+the view: an error placing them at the axis's height makes, growing with the distance from the camera's foot).
 """
 
 from __future__ import annotations
@@ -75,6 +77,8 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     tracker.belt.command(0.0, True)
     rng = np.random.default_rng(args.seed + 1)
     errs, yaw_errs, chain_ms, pred_err = [], [], [], []
+    signed: list[np.ndarray] = []
+    sight: list[np.ndarray] = []
     end_errs: dict[bool, list[float]] = {False: [], True: []}
     length_errs: dict[int, float] = {}  # per cutting, its confirmed track's length error when last seen
     seen = defaultdict(int)
@@ -120,6 +124,10 @@ def main(argv: list[str], config_path: str | None = None) -> int:
             i = min(d, key=d.get)
             if d[i] < 0.010:
                 errs.append(np.abs(o.petiole.xyz - truth_xy[i]))
+                signed.append(o.petiole.xyz[:2] - truth_xy[i][:2])
+                # The way a point seen above the stem's axis would lie off it, placed at the axis's height: away
+                # from the camera's foot, by its height times this
+                sight.append((truth_xy[i][:2] - T[:2, 3]) / (T[2, 3] - truth_xy[i][2]))
                 if math.isfinite(o.yaw):
                     tr_yaw = next(x.yaw for x in truths if x.ident == i)
                     yaw_errs.append(abs(math.degrees(math.atan2(math.sin(o.yaw - tr_yaw), math.cos(o.yaw - tr_yaw)))))
@@ -167,10 +175,17 @@ def main(argv: list[str], config_path: str | None = None) -> int:
                 pred_err.append(float(np.linalg.norm(xy - on_view[i][:2])))
         pending_pred = [x for x in pending_pred if x[0] > round(t, 6)]
     errs = np.array(errs).reshape(-1, 3)
+    e_xy, g_xy = np.array(signed).reshape(-1, 2), np.array(sight).reshape(-1, 2)
+    gg = float((g_xy * g_xy).sum())
     out = {
         "mean_abs_dx_mm": 1000 * float(errs[:, 0].mean()) if len(errs) else None,
         "mean_abs_dy_mm": 1000 * float(errs[:, 1].mean()) if len(errs) else None,
         "mean_abs_dz_mm": 1000 * float(errs[:, 2].mean()) if len(errs) else None,
+        # the signed mean (x, y), and the height above the stem's axis (least squares over the view) of what the
+        # detector's petiole pixels look at, which placing them at the axis's height turns into an error growing
+        # with the distance from the camera's foot
+        "petiole_bias_mm": (1000 * e_xy.mean(axis=0)).round(3).tolist() if len(e_xy) else None,
+        "petiole_sight_mm": 1000 * float((e_xy * g_xy).sum()) / gg if gg > 0 else None,
         "yaw_err_deg_median": statistics.median(yaw_errs) if yaw_errs else None,
         "id_switches": switches,
         "id_switches_by_cause": dict(switch_causes),
