@@ -36,6 +36,7 @@ class Backend(Protocol):
     name: str
     names: list[str]
     input_hw: tuple[int, int]
+    petiole_sight: float  # m (models.weights.ModelMeta)
 
     def __call__(self, x: np.ndarray) -> np.ndarray: ...
 
@@ -52,6 +53,7 @@ class TorchBackend:
             self.model.half()
         self.names = meta.names
         self.input_hw = meta.input_hw
+        self.petiole_sight = meta.petiole_sight
         self.name = f"torch:{self.device}{':fp16' if half else ''}"
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
@@ -81,6 +83,7 @@ class OnnxBackend:
         try:
             self.names = json.loads(props["names"])
             self.input_hw = tuple(json.loads(props["input_hw"]))
+            self.petiole_sight = float(props.get("petiole_sight", 0.0))
         except (KeyError, ValueError):
             raise ValueError(f"{path}: no detector metadata: not exported by `python -m models export`") from None
         self.name = f"onnxruntime:{self.session.get_providers()[0]}"
@@ -107,7 +110,8 @@ def export_onnx(model: DetectionModel, meta: ModelMeta, path: str | Path, opset:
         proto = onnx.load(str(raw))
     onnx.checker.check_model(proto)
     for key, value in {"names": json.dumps(meta.names), "input_hw": json.dumps(list(meta.input_hw)),
-                       "stride": json.dumps(meta.stride), "source": meta.source}.items():
+                       "stride": json.dumps(meta.stride), "source": meta.source,
+                       "petiole_sight": repr(meta.petiole_sight)}.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
     save_atomic(path, lambda t: onnx.save(proto, t))

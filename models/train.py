@@ -20,7 +20,7 @@ import sys
 import time
 from collections.abc import Sequence
 from copy import deepcopy
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -156,6 +156,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=sys.stderr, stop_after: in
             raise ValueError(f"{cfg.init}: classes {meta_init.names}, the data set has {spec.names}")
     else:
         model = DetectionModel(yolov5s(nc=len(spec.names)))
+    # A fine-tune centres its petiole boxes where the network it starts from did, until measured anew.
+    sight = meta_init.petiole_sight if cfg.init else 0.0
     model.to(device).train()
     ema = ModelEMA(model)
     opt = _optimizer(model, cfg)
@@ -213,7 +215,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=sys.stderr, stop_after: in
                 log.flush()
         if rank == 0:
             log.write("\n")
-            meta = weights.meta_of(ema.ema, names, DEFAULT_INPUT_HW, f"trained on {spec.root} ({epoch + 1} epochs)")
+            meta = replace(weights.meta_of(ema.ema, names, DEFAULT_INPUT_HW,
+                                           f"trained on {spec.root} ({epoch + 1} epochs)"), petiole_sight=sight)
             weights.save(out / "last.pt", ema.ema, meta)
             if (epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs:
                 from models.val import evaluate

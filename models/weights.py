@@ -38,22 +38,30 @@ class ModelMeta:
     input_hw: tuple[int, int]
     stride: list[int]
     source: str
+    # m above the stem's axis that the petiole boxes' centres look at (app.perception.localize): the labels mark
+    # the axis, but a convolutional detector centres on the petiole as it appears, and cannot learn the parallax
+    # that sets the two apart, for it grows with the place in the image. 0 where not measured.
+    petiole_sight: float = 0.0
 
     def to_json(self) -> str:
         return json.dumps({"cfg": self.cfg, "names": self.names, "input_hw": list(self.input_hw),
-                           "stride": self.stride, "source": self.source})
+                           "stride": self.stride, "source": self.source, "petiole_sight": self.petiole_sight})
 
     @classmethod
     def from_json(cls, text: str) -> ModelMeta:
         d = json.loads(text)
+        sight = d.get("petiole_sight", 0.0)
+        if isinstance(sight, bool) or not isinstance(sight, (int, float)) or not 0.0 <= sight <= MAX_SIGHT:
+            raise ValueError(f"petiole_sight {sight!r} outside 0..{MAX_SIGHT} m")
         return cls(cfg=d["cfg"], names=list(d["names"]), input_hw=(int(d["input_hw"][0]), int(d["input_hw"][1])),
-                   stride=[int(s) for s in d["stride"]], source=str(d["source"]))
+                   stride=[int(s) for s in d["stride"]], source=str(d["source"]), petiole_sight=float(sight))
 
 
 # What a file's metadata may ask the loader to build, checked before anything is allocated: yolov5x is 1.33 deep
 # and 1.25 wide with 1,024 channels at most before the width multiple; a hostile file asking for more would
 # allocate gigabytes first.
 MAX_MULTIPLE, MAX_CHANNELS, MAX_REPEATS, MAX_LAYERS, MAX_CLASSES = 2.0, 2048, 32, 64, 1000
+MAX_SIGHT = 0.01  # m: a petiole's leaves lie within a centimetre of its stem
 
 
 def check_cfg(cfg: object) -> None:

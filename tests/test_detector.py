@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 
 import numpy as np
@@ -192,6 +194,26 @@ def test_weights_file_round_trip(model, meta, tmp_path):
     x = torch.rand(1, 3, *SMALL_HW)
     with torch.no_grad():
         assert torch.equal(loaded(x), model(x))
+
+
+def test_the_height_a_detectors_petioles_look_at_travels_with_its_weights(model, meta, tmp_path):
+    # Measured once for a network, it reaches the localiser whichever backend runs the network; a file written
+    # before it was measured reads as 0, and a height no petiole has is refused.
+    seen = dataclasses.replace(meta, petiole_sight=0.0013)
+    path = tmp_path / "w.pt"
+    weights.save(path, model, seen)
+    assert Detector(runtime.open_backend(path), warmup=0).petiole_sight == 0.0013
+    runtime.export_onnx(model, seen, tmp_path / "w.onnx")
+    onnx = runtime.OnnxBackend(tmp_path / "w.onnx", ["CPUExecutionProvider"])
+    assert Detector(onnx, warmup=0).petiole_sight == 0.0013
+    old = json.loads(seen.to_json())
+    del old["petiole_sight"]
+    assert weights.ModelMeta.from_json(json.dumps(old)).petiole_sight == 0.0
+    blob = torch.load(path, weights_only=True)
+    blob["meta"] = json.dumps({**old, "petiole_sight": 0.5})
+    torch.save(blob, tmp_path / "far.pt")
+    with pytest.raises(weights.WeightsError, match="petiole_sight"):
+        weights.load(tmp_path / "far.pt")
 
 
 def test_weights_load_refuses_a_pickled_module(tmp_path):

@@ -15,7 +15,7 @@ from app import calibration, cli, config
 from app.record import export, labels
 from app.record.recorder import RecordingSettings, for_cell
 from app.sim import cell as sim_cell
-from models import compare
+from models import compare, weights
 from models.__main__ import main as models_main
 from models.val import box_iou
 
@@ -258,6 +258,8 @@ def test_the_loop_runs_end_to_end(missed_run, tmp_path, capsys):
     assert models_main(["train", "--data", str(out / "data.yaml"), "--weights", str(cli.DEFAULT_WEIGHTS),
                         "--epochs", "1", "--batch", "2", "--img", "64", "--val-max", "1", "--out", str(runs)]) == 0
     capsys.readouterr()
+    # the fine-tune centres its petioles where the shipped network did: the localiser places them as before
+    assert weights.load(runs / "last.pt")[1].petiole_sight == weights.load(cli.DEFAULT_WEIGHTS)[1].petiole_sight > 0
     gate = ["compare", "--data", str(out / "data.yaml"), "--split", "all", "--json", "--weights"]
     assert models_main([*gate, str(cli.DEFAULT_WEIGHTS), str(cli.DEFAULT_WEIGHTS)]) == 0
     same = json.loads(capsys.readouterr().out)

@@ -268,3 +268,60 @@ def test_a_neighbours_stem_end_paired_in_some_frames_does_not_change_the_length(
         lengths.append((s.stem_length, s.stem_length_sigma))
     assert abs(lengths[-1][0] - 0.040) < 0.0002
     assert lengths[-1][1] < lengths[3][1] and lengths[-1][1] < 0.0003  # surer with every frame
+
+
+def test_a_pixel_that_looks_above_the_stem_is_placed_on_its_axis_below(cam, T, cfg):
+    # What the pixel sees lies h above the axis; off the camera's foot, placing it at the axis's height puts it
+    # further out by h times its distance from the foot over the camera's height there (parallax).
+    h = 0.0013
+    axis = np.array([0.25, 0.35, cfg.belt.height + 0.0024])
+    u, v = render.Renderer(cam, T, cfg.belt.height, seed=0).pixel(axis + [0.0, 0.0, h])[0]
+    (seen,) = Localizer(cam, T, LocalizerConfig(cfg.belt.height, petiole_sight=h)).observe(
+        [Det(PETIOLE, 0.9, (u, v))], None, 0.0)
+    assert np.allclose(seen.petiole.xyz, axis, atol=1e-6)
+    (low,) = Localizer(cam, T, LocalizerConfig(cfg.belt.height)).observe([Det(PETIOLE, 0.9, (u, v))], None, 0.0)
+    low = low.petiole
+    foot = T[:2, 3]
+    assert np.allclose(low.xyz[:2] - axis[:2], h * (axis[:2] - foot) / (T[2, 3] - axis[2] - h), atol=1e-6)
+
+
+def test_the_shipped_detectors_petioles_lie_where_the_jaws_close_across_the_pick_zone(cfg):
+    # Cuttings across the belt, four to a frame along the pick zone (0.1-0.3 m from the camera's foot, all on one
+    # side of it): the shipped detector's petioles, placed at the height its weights say its boxes look at, are not
+    # carried downstream, as they are placed at the axis's height. (Across the belt, so that along x the detector
+    # errs across the stem, far less than along it.)
+    from app.perception import pipeline
+    from app.sim import truth
+    from app.usage import open_detector
+
+    det = open_detector(None)
+    assert det.petiole_sight > 0
+    cam, T_cal = calibration.load_camera(), calibration.load_handeye().T_base_camera
+    rend = render.Renderer(truth.CAMERA, truth.T_BASE_CAMERA, cfg.belt.height, seed=7)
+    rng = np.random.default_rng(7)
+    frames = []
+    for k in range(10):
+        placed = []
+        for j, x in enumerate((0.10, 0.16, 0.22, 0.28)):
+            c = cuttings.sample(rng)
+            heading = (0.5 if (j + k) % 2 else -0.5) * math.pi + rng.normal(0, math.radians(4))
+            xp, yp = x + rng.uniform(-0.01, 0.01), rng.uniform(0.30, 0.34)
+            placed.append(cuttings.Placed(c, xp - c.petiole_u * math.cos(heading),
+                                          yp - c.petiole_u * math.sin(heading), heading, ident=4 * k + j))
+        frame, truths = rend.render(placed, rng)
+        frames.append((frame, truths, det.detect(frame.rgb)))
+
+    def x_errors(loc) -> np.ndarray:
+        out = []
+        for frame, truths, dets in frames:
+            for o in loc.observe(dets, frame.depth, 0.0, frame.rgb):
+                tr = min(truths, key=lambda t: np.linalg.norm(o.petiole.xyz[:2] - t.petiole_xyz[:2]))
+                if np.linalg.norm(o.petiole.xyz[:2] - tr.petiole_xyz[:2]) < 0.005:
+                    out.append(o.petiole.xyz[0] - tr.petiole_xyz[0])
+        assert len(out) >= 30
+        return np.array(out)
+
+    at_sight = x_errors(pipeline.localizer(cfg, cam, T_cal, det))
+    at_axis = x_errors(pipeline.localizer(cfg, cam, T_cal))
+    assert abs(at_sight.mean()) <= 0.00025
+    assert at_axis.mean() >= 0.0004

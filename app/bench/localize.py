@@ -10,8 +10,9 @@ against the truth then, while the petiole is in view), frame_ms (median per fram
 after the detector); cut_end_err_mm_box and cut_end_err_mm_refined (median, p95: the cut end's error along
 the stem, the detector's box centre and refined, on the same detections), stem_length_err_mm (the confirmed
 tracks' petiole → cut end length when last seen); petiole_bias_mm (the signed mean of the petioles' x, y errors)
-and petiole_sight_mm (the height above the stem's axis that the detector's petiole pixels look at, fitted over
-the view: an error placing them at the axis's height makes, growing with the distance from the camera's foot).
+and petiole_sight_mm (the height above the stem's axis that the detector's petiole pixels look at beyond what its
+weights say, weights_petiole_sight_mm, fitted over the view: placed too low, they err by an amount growing with
+the distance from the camera's foot).
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     warm = 0.0
     # The twin's true camera draws; the localiser computes with the calibrated files.
     rend = render.Renderer(truth.CAMERA, truth.T_BASE_CAMERA, cfg.belt.height, seed=args.seed)
-    loc = pipeline.localizer(cfg, cam, T)
+    loc = pipeline.localizer(cfg, cam, T, det)
     tracker = pipeline.tracker(dataclasses.replace(cfg, belt=dataclasses.replace(cfg.belt, speed=speed)))
     tracker.belt.command(0.0, True)
     rng = np.random.default_rng(args.seed + 1)
@@ -186,6 +187,7 @@ def main(argv: list[str], config_path: str | None = None) -> int:
         # with the distance from the camera's foot
         "petiole_bias_mm": (1000 * e_xy.mean(axis=0)).round(3).tolist() if len(e_xy) else None,
         "petiole_sight_mm": 1000 * float((e_xy * g_xy).sum()) / gg if gg > 0 else None,
+        "weights_petiole_sight_mm": 1000 * det.petiole_sight,
         "yaw_err_deg_median": statistics.median(yaw_errs) if yaw_errs else None,
         "id_switches": switches,
         "id_switches_by_cause": dict(switch_causes),

@@ -84,7 +84,8 @@ def main(argv: list[str], config_path: str | None = None) -> int:
     cam = calibration.load_camera()
     T = calibration.load_handeye().T_base_camera
     frames = _frames(cfg, args.frames, args.seed)
-    pipe = Pipeline(open_detector(args.weights), pipeline.localizer(cfg, cam, T))
+    det = open_detector(args.weights)
+    pipe = Pipeline(det, pipeline.localizer(cfg, cam, T, det))
     for f in frames[:3]:  # warm-up
         pipe.process(f)
     settings = PanelSettings(port=0)

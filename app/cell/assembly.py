@@ -107,7 +107,7 @@ class Cell:
             self._stack.callback(self.loop.close)
             self.arm = LoopArm(self.loop)
             self.tracker = pipeline.tracker(cfg)
-            self.pipeline = Pipeline(detector, pipeline.localizer(cfg, calib.camera, calib.T_base_camera),
+            self.pipeline = Pipeline(detector, pipeline.localizer(cfg, calib.camera, calib.T_base_camera, detector),
                                      self.sink)
             data_dir.mkdir(parents=True, exist_ok=True)
             self.book = TrayBook.open(data_dir / "traybook.json", cfg.tray.rows * cfg.tray.cols)

@@ -39,6 +39,8 @@ class Detector:
             raise ValueError(f"max_det must be ≥ 1, got {max_det}")
         self.backend = backend
         self.conf_thres, self.iou_thres, self.max_det = conf_thres, iou_thres, max_det
+        # m above the stem's axis that its petiole pixels look at (the localiser places them there)
+        self.petiole_sight: float = getattr(backend, "petiole_sight", 0.0)
         blank = np.zeros((1, 3, *backend.input_hw), dtype=np.float32)
         for _ in range(warmup):
             backend(blank)

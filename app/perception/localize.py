@@ -34,6 +34,10 @@ class LocalizerConfig:
     agree_sigmas: float = 4.0
     pair_distance: tuple[float, float] = (0.02, 0.07)  # petiole ↔ stem end, m
     edge_margin: float = 2.0  # px: boxes reaching nearer the image edge are cut by it
+    # m above the stem's axis that the detector's petiole pixels look at (its weights say: models.weights); a point
+    # that high, placed at the axis's height, lies off it by its height times its distance from the camera's foot
+    # over the camera's height, an error that grows across the view
+    petiole_sight: float = 0.0
     refine: refine.RefineConfig = refine.RefineConfig()  # the cut end at full resolution
 
 
@@ -95,14 +99,15 @@ class Localizer:
         return np.array([x, y, 1.0])
 
     def point(self, u: float, v: float, depth_mm: np.ndarray | None, cls: int = PETIOLE,
-              conf: float = 1.0, on_top: bool = False) -> WorldPoint:
-        """The point on the stem's axis seen at (u, v): labelled there (a box's centre), or, on_top, a pixel of the
-        stem's top surface (an edge found in the image), the axis half a stem below it."""
+              conf: float = 1.0, above: float = 0.0) -> WorldPoint:
+        """The point on the stem's axis under what (u, v) sees `above` it (m): 0 for a point labelled on the axis,
+        stem_half for a pixel of the stem's top surface (an edge found in the image), the detector's
+        petiole_sight for its petiole boxes."""
         cfg = self.cfg
         ray = self.ray(u, v)
         R, t = self.T[:3, :3], self.T[:3, 3]
         d_base = R @ ray
-        plane_z = cfg.belt_height + cfg.stem_half * (2.0 if on_top else 1.0)
+        plane_z = cfg.belt_height + cfg.stem_half + above
         s_plane = (plane_z - t[2]) / d_base[2] if abs(d_base[2]) > 1e-9 else math.nan
         var_plane = (cfg.plane_sigma / abs(d_base[2])) ** 2 if abs(d_base[2]) > 1e-9 else math.inf
         if depth_mm is not None:
@@ -110,8 +115,8 @@ class Localizer:
         else:
             z, sd, n = math.nan, math.nan, 0
         if n:
-            # Depth is the range along the optical axis; the stem's centre lies half a stem below its top.
-            z = z + (0.0 if on_top else cfg.stem_half)
+            # Depth is the range along the optical axis to the stem's top, half a stem above its centre.
+            z = z + cfg.stem_half - above
             sensor = cfg.depth_sigma_at_06 * (z / 0.6) ** 2
             var_depth = sd**2 + (sensor / math.sqrt(n)) ** 2 + (0.5 * cfg.stem_half) ** 2
         if n and math.isfinite(s_plane) and abs(z - s_plane) <= cfg.agree_sigmas * math.sqrt(var_depth + var_plane):
@@ -128,7 +133,7 @@ class Localizer:
         px_sigma = 1.0 / self.cam.K[0, 0] * s
         cov_cam = np.diag([px_sigma**2, px_sigma**2, 0.0])
         cov_cam = cov_cam + var * np.outer(ray, ray)  # p = s·ray: the range's variance along the ray
-        xyz = R @ p_cam + t - (np.array([0.0, 0.0, cfg.stem_half]) if on_top else 0.0)
+        xyz = R @ p_cam + t - np.array([0.0, 0.0, above])
         return WorldPoint(xyz, R @ cov_cam @ R.T, cls, conf, (u, v), source, n)
 
     def _inside(self, box: tuple[float, float, float, float]) -> bool:
@@ -143,7 +148,8 @@ class Localizer:
         refine)."""
         # A box the image edge cuts has its centre pulled inwards: not the petiole's position.
         whole = [d for d in detections if self._inside(d.box)]
-        pets = [self.point(*d.grasp, depth_mm, PETIOLE, d.conf) for d in whole if d.cls == PETIOLE]
+        pets = [self.point(*d.grasp, depth_mm, PETIOLE, d.conf, self.cfg.petiole_sight)
+                for d in whole if d.cls == PETIOLE]
         ends = [self.point(*d.grasp, depth_mm, STEM_END, d.conf) for d in whole if d.cls == STEM_END]
         pairs: dict[int, int] = {}
         if pets and ends:
@@ -158,7 +164,7 @@ class Localizer:
                 e = ends[pairs[i]]
                 at = refine.cut_end(rgb, p.pixel, e.pixel, self.cfg.refine) if rgb is not None else None
                 if at is not None:
-                    e = self.point(*at, depth_mm, STEM_END, e.conf, on_top=True)
+                    e = self.point(*at, depth_mm, STEM_END, e.conf, above=self.cfg.stem_half)
                 straight = refine.straightness(rgb, p.pixel, e.pixel, self.cfg.refine) if rgb is not None else math.nan
                 dx, dy = e.xyz[:2] - p.xyz[:2]
                 length = math.hypot(dx, dy)

@@ -30,9 +30,11 @@ log = logging.getLogger("perception")
 READ_TIMEOUT = 1.0  # s without a frame before the camera counts as stopped
 
 
-def localizer(cfg: CellConfig, camera: CameraInfo, T_base_camera: np.ndarray) -> Localizer:
-    """The localiser as the cell configures it: the calibrated camera and the belt plane."""
-    return Localizer(camera, T_base_camera, LocalizerConfig(cfg.belt.height))
+def localizer(cfg: CellConfig, camera: CameraInfo, T_base_camera: np.ndarray, detector: object = None) -> Localizer:
+    """The localiser as the cell configures it: the calibrated camera and the belt plane, and the height its
+    detector's petiole pixels look at (a detector that answers with the labels' own points, none)."""
+    sight = float(getattr(detector, "petiole_sight", 0.0))
+    return Localizer(camera, T_base_camera, LocalizerConfig(cfg.belt.height, petiole_sight=sight))
 
 
 def tracker(cfg: CellConfig) -> Tracker:

@@ -254,7 +254,7 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
     ctx = _context(rec)
     cfg = ctx.cfg
     # The perception chain as the cell builds it, from the recorded configuration and calibration.
-    pipe = pipeline.Pipeline(detector, pipeline.localizer(cfg, ctx.camera, ctx.T_base_camera))
+    pipe = pipeline.Pipeline(detector, pipeline.localizer(cfg, ctx.camera, ctx.T_base_camera, detector))
     tracker = pipeline.tracker(cfg)
     taken: set[int] = set()
     # The choice needs neither an arm nor a tray book: tracks, joints and times only; the cell's geometry
