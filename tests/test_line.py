@@ -12,6 +12,7 @@ from app.cell.values import Grasp
 from app.cli import DEFAULT_WEIGHTS
 from app.perception.belt import BeltTimeline
 from app.perception.detector import Detector
+from app.record.sink import NullSink
 from app.sim import cell, cuttings
 from app.sim.world import World, WorldConfig, extent_x
 
@@ -107,6 +108,10 @@ class Line:
         if choice.ride is not None:
             self.r.cycle.belt.fixed = choice.ride[1]
 
+    def close_for(self, choice) -> tuple[bool, bool]:
+        """The valve told close_s before the choice's tool meets the cutting, as the cycle tells it."""
+        return self.close_at(choice.t_leave + self.p + choice.meet - self.r.cycle.cc.close_s)
+
     def close_at(self, when: float) -> tuple[bool, bool]:
         """The valve told to close at `when` (a cell step); the jaws' outcome (on a moving belt, held)."""
         while self.now < when - 0.5 * self.p:
@@ -156,7 +161,7 @@ def test_a_stem_the_belt_carries_past_the_closing_jaws_is_missed_unless_the_tool
         c = line.target()
         assert c.ride is not None and line.r.cycle.cc.grasp == Grasp.TRACK
         line.play(c)
-        moving, held = line.close_at(c.t_leave + line.p + c.meet)
+        moving, held = line.close_for(c)
         assert moving and held
         assert grasp_error_mm(line) <= 1.5  # the stem moved 10 mm while the jaws closed; the tool with it
         # The tool rides on and lifts off, and comes to rest: the trajectory ends within the joints' limits.
@@ -164,6 +169,35 @@ def test_a_stem_the_belt_carries_past_the_closing_jaws_is_missed_unless_the_tool
         assert line.r.cycle.arm.fault() is None and not line.r.arm.busy()
     finally:
         line.close()
+
+
+class Targets(NullSink):
+    def __init__(self) -> None:
+        self.arrive: dict[int, float] = {}
+
+    def target(self, stamp, target) -> None:
+        self.arrive[target["track"]] = target["arrive_s"]
+
+
+def test_the_jaws_close_on_the_way_down_and_meet_the_stem_as_the_tool_arrives(cfg, detector, tmp_path):
+    # The valve is told close_s before the tool is at the stem: the jaws close as it comes down, meet the stem as
+    # it arrives, and the transfer leaves a sensing time later, not close_s later. Each cutting is held and stuck.
+    sink = Targets()
+    r = cell.TwinRun(cfg.with_keys("motion", grasp="stop"), detector, cell.SimConfig(cuttings=2, seed=3, unfit=0.0),
+                     tmp_path, sink=sink)
+    try:
+        r.start()
+        r.until(lambda: r.done() or r.cycle.state == "fault", 120.0)
+        cc, p = r.cycle.cc, r.scheduler.period
+        planted = [rec for rec in r.cycle.records if rec.outcome == "planted"]
+        assert len(planted) == 2 and all(held for _, held in r.plant.grasps)
+        for rec in planted:
+            # the tool is at the stem two periods after arrive_s (the loop's next cycle, the drives' SYNC)
+            waited = rec.t_grasp - (sink.arrive[rec.track] + 2 * p)
+            assert 0.0 <= waited <= cc.sense_s + 2 * p < cc.close_s
+        assert max(abs(e) for res in r.plant.results for e in res["grasp_error"][:2]) < 0.0015
+    finally:
+        r.close()
 
 
 @pytest.mark.parametrize("running", [True, False])
@@ -187,7 +221,7 @@ def test_a_belt_that_stops_or_starts_under_a_tracked_grasp_is_followed(cfg, dete
         line.play(c)
         line.belt(running, at=c.ride[0] + 0.01)  # told inside the ride: it waits for the ride's end
         assert line.r.cycle.belt.scheduled(line.now)[-1][0] == pytest.approx(c.ride[1])
-        moving, held = line.close_at(c.t_leave + line.p + c.meet)
+        moving, held = line.close_for(c)
         assert held
         assert grasp_error_mm(line) <= 1.5
         line.step(round((c.traj.duration - c.meet) / line.p) + 5)

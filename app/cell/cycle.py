@@ -8,12 +8,13 @@ The target choice is app.cell.targets, the transfer's ranking and planning app.c
 app.cell.motion (IK, clear checks, plans that stay clear); this module is the state machine.
 
 Running, per cutting: approach (from where the last insertion ended, through a retract point and a point
-above the target, down to the grasp pose where the cutting will be when the gripper arrives), close the
-gripper, transfer (through a lift point and a point above the tray cell, down to the insertion pose at the
-stem length this cutting was seen to have, turned about the vertical as gets it there soonest), push,
-release — and straight on to the next cutting. There is no return to zero: the next target and its
-approach are computed while the current cutting is carried to the tray, and the transfer's candidate turns
-while the arm goes for the cutting; at the grasp only the transfer itself is planned. Jaws that close on
+above the target, down to the grasp pose where the cutting will be when the gripper arrives, the jaws closing
+on the way down so that they meet the stem as the tool arrives), transfer (through a lift point and a point
+above the tray cell, down to the insertion pose at the stem length this cutting was seen to have, turned about
+the vertical as gets it there soonest), push, release — and straight on to the next cutting. There is no
+return to zero: the next target and its approach are computed while the current cutting is carried to the tray,
+and the transfer's candidate turns while the arm goes for the cutting; at the grasp only the transfer itself is
+planned. Jaws that close on
 nothing open and rise straight up, and the cutting, perhaps pushed aside, is gone for again once the
 tracker has found it afresh.
 """
@@ -148,7 +149,7 @@ class Cycle:
         belt = tracks.belt if tracks is not None else BeltTimeline(0.0, running=True)
         self.valve = BeltValve(belt, arm, model_period, self.cc.hold_s)
         self._closed_at = math.nan  # when the closing jaws met the current cutting
-        self._meet_at = math.nan  # when the gripper's valve is told to close on it (the approach's meet)
+        self._close_at = math.nan  # when the gripper's valve is told to close on it (close_s before the meet)
         self._playing: JointTrajectory | None = None  # the trajectory played last, and when
         self._played_at = math.nan
         self._queued: JointTrajectory | None = None  # to play once the one playing has ended
@@ -318,9 +319,9 @@ class Cycle:
     def _advance(self, now: float) -> None:
         self.valve.due(now)
         self.zone.scan(now, self.tracker, self._taken)
-        if self.phase == Phase.APPROACH and now >= self._meet_at - 0.5 * self.model_period:
-            # The valve reaches the I/O node at the loop's next cycle, as the tool meets the cutting (on a running
-            # belt it rides on with it).
+        if self.phase == Phase.APPROACH and now >= self._close_at - 0.5 * self.model_period:
+            # The valve reaches the I/O node at the loop's next cycle, close_s before the tool meets the cutting:
+            # the jaws close as it comes down and meet the stem as it arrives (on a running belt it rides on with it).
             self.arm.set_valve("gripper", True)
             self.phase, self._deadline = Phase.CLOSING, now + self.model_period + self.cc.close_s + self.cc.sense_s
             self._closed_at = now + self.model_period + self.cc.close_s
@@ -425,7 +426,9 @@ class Cycle:
                                   plan_s=[nxt.plan_s])
         self._cur_lb_from = q_from
         self._go(nxt.traj, now)
-        self._meet_at = now + self.model_period + nxt.meet
+        # The jaws take close_s from the valve to the stem: told that much before the tool is there (never before
+        # the approach has begun), they meet the stem as it arrives, and the cell does not stand at the belt for them.
+        self._close_at = now + self.model_period + max(nxt.meet - self.cc.close_s, 0.0)
         if nxt.ride is not None:  # the belt's timeline is final until the jaws hold the stem
             self.belt.fixed = nxt.ride[1]
         self._risen = self.cc.lift if nxt.ride is not None else 0.0

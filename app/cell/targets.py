@@ -51,8 +51,8 @@ class Choice:
     belt_stop: float | None = None
     t_chosen: float = math.nan  # when the choice was made (what the belt had been told by then counts)
     bend: bool = False  # chosen with a bend of its path asked for (choose's `bend`, what a replay asks again)
-    # s of the trajectory at which the jaws meet the cutting (its end, on a standing belt); the valve is told a
-    # control period before, so that its output reaches the I/O node then
+    # s of the trajectory at which the jaws meet the cutting (its end, on a standing belt); the valve is told close_s
+    # and a control period before, so that its output reaches the I/O node as the jaws start to close
     meet: float = math.nan
     # grasp = "track": the trajectory's window on the belt (the cell's times, from its start until the jaws hold
     # the stem), which no later belt command may change; and the belt's timeline it was planned on
@@ -212,7 +212,9 @@ class Targets:
         arrive = t_leave + self.lag + 1.5
         asked, bend = bend, bend and self.quiet(belt, now)  # the belt as it runs with this target held
         total_plan, shape, searched = 0.0, None, not bend
-        dwell = c.close_s + 2 * self.period  # the jaws meet the stem within a period of close_s after the valve
+        # The valve is told close_s before t_a (app.cell.cycle): the jaws meet the stem at t_a, within a period; the
+        # tool keeps the belt's speed a period more before it lifts off.
+        dwell = 2 * self.period
         t_a, lift = 1.5, None
         for _ in range(c.intercept_iterations):
             if not track:
