@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from app import calibration, config
+from app.cell import report
 from app.cell.grading import REASONS, Grader, GradingConfig
 from app.cli import DEFAULT_WEIGHTS
 from app.perception import pipeline
@@ -182,3 +183,50 @@ def test_an_unfit_cutting_rides_off_into_the_reject_bin_and_the_fit_ones_are_stu
     assert rep["rejected_by_reason"] == {"too short": 1}
     assert r.fates[first.ident] == ("rejected", "too short")
     assert rep["grading"]["precision"] == 1.0 and rep["grading"]["by_kind"]["short"]["recall"] == 1.0
+    # The confusion says what became of each true kind; pooled, it gives the same figures as the run's own.
+    assert rep["grading"]["confusion"]["short"] == {"too short": 1}
+    assert rep["grading"]["confusion"]["fit"].get("stuck") == 2
+    pooled = report.grading_pooled(rep["grading"]["confusion"])
+    assert pooled["precision"] == 1.0 and pooled["by_kind"]["short"] == {"cases": 1, "recall": 1.0}
+
+
+def test_runs_pool_by_their_confusions_per_reason_and_kind():
+    # Two runs: 10 short cuttings, 9 rejected as too short; 10 crossed, 8 rejected as crossed and one of them as
+    # too short; 2 fit ones rejected, one as too short and one as crossed; one bent one said "no cut end".
+    a = {"fit": {"stuck": 30, "too short": 1}, "short": {"too short": 5, "stuck": 1}, "crossed": {"crossed": 4}}
+    b = {"fit": {"stuck": 28, "crossed": 1}, "short": {"too short": 4}, "crossed": {"crossed": 4, "too short": 1,
+         "unaccounted": 1}, "broken": {"no cut end": 1}}
+    added = {k: {f: a.get(k, {}).get(f, 0) + b.get(k, {}).get(f, 0) for f in {*a.get(k, {}), *b.get(k, {})}}
+             for k in {*a, *b}}
+    g = report.grading_pooled(added)
+    assert g["precision"] == pytest.approx(19 / 21)  # 21 rejected, 2 of them fit
+    assert g["recall"] == pytest.approx(19 / 21)  # 21 unfit, 19 rejected for some reason
+    assert g["by_reason"]["too short"] == {"rejected": 11, "precision": pytest.approx(9 / 11)}
+    assert g["by_reason"]["crossed"]["precision"] == pytest.approx(8 / 9)
+    assert g["by_kind"]["crossed"] == {"cases": 10, "recall": pytest.approx(0.8)}
+    assert g["by_kind"]["broken"]["recall"] == 1.0  # "no cut end" names a broken cutting
+
+
+def test_bench_pool_adds_runs_and_refuses_what_is_no_report(tmp_path, capsys):
+    import json
+
+    from app import cli
+
+    run = {"cycle_s": 3.0, "lower_bound_s": 2.5, "planted": 31, "handled": 32, "depth_ok_pct": 100.0,
+           "vertical_ok_pct": 100.0, "damage_pct": 0.0, "passed_unpicked_fit": 0, "refused_fit": {},
+           "grading": {"confusion": {"fit": {"stuck": 31}, "short": {"too short": 2}}}}
+    paths = []
+    for k, planted in enumerate((31, 32)):
+        p = tmp_path / f"run{k}.json"
+        p.write_text(json.dumps(run | {"planted": planted, "depth_ok_pct": 100.0 - 10 * k}))
+        paths.append(str(p))
+    assert cli.main(["bench", "pool", *paths]) == 0
+    got = json.loads(capsys.readouterr().out)["pooled"]
+    assert got["handled"] == 64 and got["planted"] == 63
+    assert got["depth_ok_pct"] == pytest.approx((31 * 100 + 32 * 90) / 63)
+    assert got["grading"]["by_kind"]["short"] == {"cases": 4, "recall": 1.0}
+    bad = tmp_path / "bad.json"
+    bad.write_text("[1, 2]")
+    assert cli.main(["bench", "pool", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a bench cell report" in err[0]

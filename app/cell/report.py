@@ -214,4 +214,34 @@ def grading_figures(unfit: dict[int, str], planted: set[int], fell: set[int],
         out["by_kind"][kind] = {"unfit": len(are), "rejected": len(said),
                                 "precision": share(sum(unfit.get(i) == kind for i in said), len(said)),
                                 "recall": share(sum(rejected.get(i) == kind for i in are), len(are))}
+    # Per true kind (fit or the twin's unfit kind), what became of it: stuck, rejected for a reason in words, refused
+    # (for where it lay or how sure the cell was), or nothing said (rode off unaccounted). Runs pool by adding these.
+    confusion: dict[str, dict[str, int]] = {}
+    for i in sorted(known):
+        what, why = fates.get(i, ("", ""))
+        fate = ("stuck" if i in planted else why if what == "rejected" else "refused" if what == "refused"
+                else "unaccounted")
+        row = confusion.setdefault(unfit.get(i, "fit"), {})
+        row[fate] = row.get(fate, 0) + 1
+    out["confusion"] = confusion
     return out
+
+
+def grading_pooled(confusion: dict[str, dict[str, int]]) -> dict:
+    """Grading's figures from a confusion (grading_figures', or several runs' added): precision and recall overall;
+    per reason the cell gives, its precision (of those rejected so, the share of the kind it names); per true kind,
+    its recall (of those, the share rejected for a reason naming that kind)."""
+    def share(num: int, den: int) -> float | None:
+        return num / den if den else None
+
+    reasons = sorted({f for row in confusion.values() for f in row if f in KIND_OF})
+    rejected = {r: sum(row.get(r, 0) for row in confusion.values()) for r in reasons}
+    unfit = {k: sum(row.values()) for k, row in confusion.items() if k != "fit"}
+    fit_rejected = sum(confusion.get("fit", {}).get(r, 0) for r in reasons)
+    return {"precision": share(sum(rejected.values()) - fit_rejected, sum(rejected.values())),
+            "recall": share(sum(confusion[k].get(r, 0) for k in unfit for r in reasons), sum(unfit.values())),
+            "by_reason": {r: {"rejected": n, "precision": share(confusion.get(KIND_OF[r], {}).get(r, 0), n)}
+                          for r, n in rejected.items()},
+            "by_kind": {k: {"cases": n, "recall": share(sum(confusion[k].get(r, 0) for r in reasons
+                                                            if KIND_OF[r] == k), n)}
+                        for k, n in sorted(unfit.items())}}
