@@ -81,7 +81,7 @@ class FakeTracks:
         del self._tracks[ident]
         return [ident]
 
-    def disturb(self, ident: int) -> None:
+    def disturb(self, ident: int, at: float) -> None:
         self.disturbed.append(ident)
 
     def cut_end(self, ident: int, stamp: float) -> np.ndarray | None:

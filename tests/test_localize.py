@@ -213,6 +213,32 @@ def test_a_cutting_the_jaws_pushed_aside_keeps_its_track_and_is_confirmed_afresh
     assert len(tracker.tracks()) == 2  # the neighbour's, and no third born on the pushed cutting
 
 
+def test_a_frame_from_before_the_jaws_met_the_stem_does_not_settle_the_pushed_track():
+    # The miss is known after a frame taken just before the jaws met the stem has been captured: processed after
+    # the disturbance, that frame shows the cutting where it lay. The pushed cutting, seen 6.5 mm aside in the
+    # frames after, is still the same track.
+    from app.perception.localize import CuttingObservation, WorldPoint
+
+    speed, sigma = 0.05, 0.0006
+    tracker = Tracker(TrackerConfig(belt_speed_prior=speed))
+
+    def obs(x: float, y: float, t: float) -> CuttingObservation:
+        wp = WorldPoint(np.array([x + speed * t, y, 0.2024]), np.diag([sigma**2, sigma**2, 1e-8]), PETIOLE, 0.9,
+                        (0.0, 0.0), "fused", 49)
+        return CuttingObservation(wp, math.radians(5.0), 0.02, None, t)
+
+    for k in range(10):
+        tracker.update([obs(0.10, 0.32, k / 10)], k / 10)
+    (target,) = [s.ident for s in tracker.tracks()]
+    tracker.disturb(target, at=1.04)  # the jaws met the stem at 1.04 s, pushing it aside
+    tracker.update([obs(0.10, 0.32, 1.0)], 1.0)  # taken at 1.0 s: where it lay
+    assert not {s.ident: s for s in tracker.tracks()}[target].confirmed
+    for k in range(11, 16):
+        tracker.update([obs(0.10, 0.3265, k / 10)], k / 10)
+    (mine,) = tracker.tracks()
+    assert mine.ident == target and mine.confirmed and mine.xy[1] == pytest.approx(0.3265, abs=0.001)
+
+
 def test_the_cut_end_is_refined_at_full_resolution_where_the_box_centre_is_a_millimetre_off(cam, T, cfg):
     # The detector places a stem end's box centre to about a pixel at its half resolution (a millimetre on the
     # belt); the depth follows the cut end one for one. Refined, the end lies within a fifth of a millimetre.

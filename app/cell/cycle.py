@@ -123,7 +123,7 @@ class Tracks(Protocol):
 
     def retire(self, ident: int) -> list[int]: ...
 
-    def disturb(self, ident: int) -> None: ...
+    def disturb(self, ident: int, at: float) -> None: ...
 
     def cut_end(self, ident: int, stamp: float) -> np.ndarray | None: ...
 
@@ -450,7 +450,7 @@ class Cycle:
 
     def _grasped(self, now: float) -> None:
         rec = self._cur
-        rec.t_grasp = now
+        rec.t_grasp, rec.t_meet = now, self._closed_at
         # The newest frame in the tracks when the jaws closed: a replay retires or disturbs the track there too.
         rec.tracks_stamp = max((t.stamp for t in self.tracker.tracks()), default=math.nan)
         # Where the drives put the tool as the jaws met the stem; the transfer leaves from where the trajectory playing
@@ -464,7 +464,7 @@ class Cycle:
             # Still on the belt, perhaps pushed aside: gone for again once frames have found it, `retries` times.
             self._attempts[rec.track] = self._attempts.get(rec.track, 0) + 1
             if self._attempts[rec.track] <= self.cc.retries:
-                self.tracker.disturb(rec.track)
+                self.tracker.disturb(rec.track, rec.t_meet)
                 self._taken.discard(rec.track)
                 rec.retry = True
             self._record(now)

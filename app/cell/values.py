@@ -90,7 +90,8 @@ class CuttingRecord:
     track: int
     cell: int | None
     t_start: float
-    t_grasp: float = math.nan
+    t_grasp: float = math.nan  # when the cell knew what the jaws hold (sense_s after they met the stem)
+    t_meet: float = math.nan  # when the jaws met the stem
     t_insert: float = math.nan
     t_end: float = math.nan
     target_xyz: list[float] = field(default_factory=list)

@@ -170,6 +170,8 @@ class Tracker:
         self._next = 1
         self._stamp: float | None = None
         self._travelled = 0.0  # s at full speed the belt has run since the first frame (cut_end)
+        # Tracks disturbed by the jaws, by ident: when the jaws met the stem and how well the position is known then
+        self._disturbed: dict[int, tuple[float, float]] = {}
 
     def _new_filter(self, obs: CuttingObservation) -> KalmanFilter:
         """A new cutting starts at the belt's velocity with the belt's uncertainty: it lies on the belt, and
@@ -270,6 +272,13 @@ class Tracker:
                                            straight_samples=[o.straightness] if math.isfinite(o.straightness)
                                            else []))
                 self._next += 1
+        # A frame taken before the jaws met a disturbed track's stem shows the cutting where it lay, not where they
+        # left it: the disturbance stands until frames from after it come.
+        for ident, (at, sigma) in list(self._disturbed.items()):
+            if stamp < at:
+                self._unsettle(ident, sigma)
+            else:
+                del self._disturbed[ident]
         return self.tracks()
 
     def _correct(self, t: _Track, o: CuttingObservation) -> None:
@@ -331,12 +340,17 @@ class Tracker:
                     out.append(u.ident)
         return out
 
-    def disturb(self, ident: int, sigma: float = 0.01) -> None:
-        """The jaws closed beside track `ident`'s cutting and may have pushed or turned it: its position is
-        known no better than `sigma` (m), and its yaw not at all, until frames tell them again. The track
-        keeps its identity (the gate widens with the covariance, up to gate_cap) and is no target until
-        confirmed afresh by new frames, the jaws gone. A track born near it since the jaws closed is the
-        pushed cutting seen early, and goes."""
+    def disturb(self, ident: int, at: float = -math.inf, sigma: float = 0.01) -> None:
+        """The jaws closed beside track `ident`'s cutting at `at` and may have pushed or turned it: its position
+        is known no better than `sigma` (m), and its yaw not at all, until frames from after `at` tell them again
+        (a frame taken before, and processed after this call, changes nothing). The track keeps its identity (the
+        gate widens with the covariance, up to gate_cap) and is no target until confirmed afresh by new frames,
+        the jaws gone. A track born near it since the jaws closed is the pushed cutting seen early, and goes."""
+        self._unsettle(ident, sigma)
+        if self._stamp is None or self._stamp < at:
+            self._disturbed[ident] = (at, sigma)
+
+    def _unsettle(self, ident: int, sigma: float) -> None:
         for t in self._tracks:
             if t.ident == ident and not t.retired:
                 p = t.kf.P[:2, :2]

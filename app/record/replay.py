@@ -209,8 +209,8 @@ class _Untaken:
     def retire(self, ident: int) -> list[int]:
         return self.tracker.retire(ident)
 
-    def disturb(self, ident: int) -> None:
-        self.tracker.disturb(ident)
+    def disturb(self, ident: int, at: float) -> None:
+        self.tracker.disturb(ident, at)
 
     def cut_end(self, ident: int, stamp: float) -> np.ndarray | None:
         return self.tracker.cut_end(ident, stamp)
@@ -302,7 +302,9 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
         if c.get("outcome") != "missed":
             grasps.append((before, c["track"], "retire"))
         elif c.get("retry"):  # as the cell decided (recordings before retries have no such key)
-            grasps.append((before, c["track"], "disturb"))
+            meet = c.get("t_meet")  # recordings before it: the jaws met the stem sense_s before the cell knew
+            meet = meet if isinstance(meet, (int, float)) and math.isfinite(meet) else c["t_grasp"] - cycle.cc.sense_s
+            grasps.append((before, c["track"], ("disturb", meet)))
     src = ReplaySource(path)
     frames = compared = identical = n_rec = n_new = 0
     gained_all = lost_all = 0
@@ -325,7 +327,7 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
                 if what == "retire":
                     tracker.retire(ident)
                 else:
-                    tracker.disturb(ident)
+                    tracker.disturb(ident, what[1])
                     taken.discard(ident)
             belt_until(frame.stamp)
             tracks = tracker.update(got.observations, frame.stamp)
