@@ -310,10 +310,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     _recording(lambda: reader.Recording.open(args.file))
     grading = None
-    if args.grading:
+    if args.judge_config:
         from app.cell.grading import GradingConfig
 
-        grading = GradingConfig.from_config(load_config(args.grading))
+        grading = GradingConfig.from_config(load_config(args.judge_config))
     detector = open_detector(args.weights)
     return _recording(lambda: commands.replay(args.file, detector, args.weights or str(DEFAULT_WEIGHTS),
                                               args.report, args.fast, grading))
@@ -411,7 +411,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--weights", help=f"detector weights (default {DEFAULT_WEIGHTS})")
     s.add_argument("--report", metavar="FILE.json")
     s.add_argument("--fast", action="store_true", help="as fast as possible, not at the recorded pace")
-    s.add_argument("--grading", metavar="CELL.toml",
+    s.add_argument("--config", dest="judge_config", metavar="NEW.toml",
                    help="judge the frames by this configuration's [grading], not the recorded one's")
     s.set_defaults(func=cmd_replay)
     return p

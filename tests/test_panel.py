@@ -279,7 +279,47 @@ def test_the_figures_count_a_retried_cutting_once_and_judge_only_what_the_cell_m
             CuttingRecord(1, 0, 5.0, t_end=9.0, outcome="planted", stem_length_sigma=0.0004, inclination=incl),
             CuttingRecord(2, 1, 1790.0, t_end=1800.0, outcome="planted", stem_length_sigma=0.002, inclination=incl),
             CuttingRecord(3, None, 1800.0, outcome="missed")]
-    f = operator.figures(recs, rejected=2, cfg=cfg)  # two stuck in the half hour from the first start
-    assert f["planted"] == 2 and f["missed_pct"] == pytest.approx(33.3) and f["rejected"] == 2
+    f = operator.figures(recs, rejected=["too short", "crossed", "too short"], cfg=cfg)  # two stuck in the half hour
+    assert f["planted"] == 2 and f["missed_pct"] == pytest.approx(33.3) and f["rejected"] == 3
+    assert f["rejected_by_reason"] == {"too short": 2, "crossed": 1}
     assert f["depth_ok_pct"] == 50.0  # the second's length was too uncertain to be sure of its depth
     assert f["upright_pct"] == 100.0 and f["per_hour"] == 4
+
+
+def test_the_operator_reads_why_a_cutting_was_graded_out(tmp_path):
+    # The first cutting to come is too short: the events say so in words, and the tray's graded-out count names it.
+    import math
+
+    from app.sim import cuttings
+
+    cfg = config.load()
+    s = replace(service_settings.from_config(cfg), mode="sim", data_dir=tmp_path / "data",
+                recording_dir=tmp_path / "rec", socket=tmp_path / "ctl.sock")
+    args = argparse.Namespace(cuttings=2, seed=3, disordered=False, threaded=False)
+    cell = commands._compose(cfg, s, None, open_detector(None), NullSink(),
+                             calibration.load_camera(s.camera_calibration), args)
+    w = cell.plant.world  # the lockstep twin's world
+    first = max(w.on_belt, key=lambda p: p.petiole(0.0)[0])
+    short = cuttings.sample(np.random.default_rng(1), "short")
+    pet = first.petiole(0.0)
+    w.on_belt[w.on_belt.index(first)] = replace(
+        first, cutting=short, x=float(pet[0] - short.petiole_u * math.cos(first.heading)),
+        y=float(pet[1] - short.petiole_u * math.sin(first.heading)))
+    service = Service(cell, s, NullSink())
+    thread = threading.Thread(target=service.run, daemon=True)
+    thread.start()
+    try:
+        assert service.handle({"cmd": "start"})["ok"]
+        end, st = time.monotonic() + 240.0, {}
+        while time.monotonic() < end:
+            st = service.handle({"cmd": "status"})["status"]
+            if any(e["kind"] == "graded" for e in st["events"]):
+                break
+            time.sleep(0.2)
+        graded = [e["text"] for e in st["events"] if e["kind"] == "graded"]
+        assert len(graded) == 1 and graded[0].endswith("graded out: too short, into the reject bin"), st["events"]
+        assert st["figures"]["tray"]["rejected_by_reason"] == {"too short": 1}
+    finally:
+        service.request_stop()
+        thread.join(60)
+    assert not thread.is_alive()

@@ -5,6 +5,7 @@ import io
 import json
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -503,9 +504,10 @@ def test_a_hostile_record_or_attachment_is_one_line_naming_it(small_recording, t
     assert len(err) == 1 and "Traceback" not in err[0] and str(bad) in err[0] and says in err[0], err
 
 
-def test_a_replay_judges_the_recorded_frames_by_another_grading_rule(cfg, tmp_path):
-    """A grower widens the length range after a shift: the replay of its recording says which cuttings the new
-    rule would have stuck, and with the recorded rule it gives the recorded verdicts."""
+def test_a_replay_judges_the_recorded_frames_by_another_grading_rule(cfg, tmp_path, capsys):
+    """A grower changes the length range after a shift: the replay of its recording says which cuttings the new
+    rule would have stuck or rejected, and how that scores against the twin's truth; with the recorded rule it gives
+    the recorded verdicts."""
     import math
     from dataclasses import replace as with_
 
@@ -525,6 +527,7 @@ def test_a_replay_judges_the_recorded_frames_by_another_grading_rule(cfg, tmp_pa
         w.on_belt[w.on_belt.index(first)] = with_(
             first, cutting=short, x=float(pet[0] - short.petiole_u * math.cos(first.heading)),
             y=float(pet[1] - short.petiole_u * math.sin(first.heading)))
+        w.unfit[first.ident] = "short"
         r.start()
         assert r.until(lambda: r.done() and first.ident in r.fates, 300.0)
     finally:
@@ -533,6 +536,32 @@ def test_a_replay_judges_the_recorded_frames_by_another_grading_rule(cfg, tmp_pa
     assert r.fates[first.ident] == ("rejected", "too short")
     same = replay.replay(path, det, sha256(cli.DEFAULT_WEIGHTS))["grading"]
     assert same["recorded"] >= 1 and same["same"] == same["recorded"] == same["replayed"]
-    wide = replay.replay(path, det, sha256(cli.DEFAULT_WEIGHTS), grading=GradingConfig(length_range=(0.02, 0.05)))
-    assert {"recorded": "too short", "replayed": None} in [
-        {k: d[k] for k in ("recorded", "replayed")} for d in wide["grading"]["differing"]]
+    # Against the twin's truth, recorded with each frame: the short cutting found, nothing fit rejected.
+    assert same["truth"]["recorded"]["by_kind"]["short"] == {"cases": 1, "recall": 1.0}
+    assert same["truth"]["recorded"]["precision"] == 1.0 == same["truth"]["replayed"]["precision"]
+    # A new range whose bounds lie between the measured lengths: the verdicts that change are exactly those of
+    # the cuttings whose length crosses a bound (where no other reason holds it back), and no other.
+    lengths = {int(k): v for k, v in same["lengths_m"].items()}
+    verdicts = {int(k): v for k, v in same["verdicts"].items()}
+    (short,) = [v for v in lengths.values() if v < 0.032]
+    fit = sorted(v for v in lengths.values() if 0.032 <= v <= 0.048)
+    gaps = [(b - a, (a + b) / 2) for a, b in zip(fit, fit[1:], strict=False) if b - a > 0.001]
+    old, new_range = (0.032, 0.048), (short - 0.001, max(gaps)[1] if gaps else 0.05)
+
+    def crosses(v: float) -> bool:
+        return any((v < a) != (v < b) for a, b in zip(old, new_range, strict=True))
+
+    new = replay.replay(path, det, sha256(cli.DEFAULT_WEIGHTS), grading=GradingConfig(length_range=new_range))
+    changed = {d["track"] for d in new["grading"]["differing"] if d["recorded"] != d["replayed"]}
+    by_length = {k for k in lengths if verdicts.get(k) in (None, "too short", "too long")}
+    assert changed == {k for k in by_length if crosses(lengths[k])}
+    assert any(d["recorded"] == "too short" and d["replayed"] is None for d in new["grading"]["differing"])
+    if gaps:  # a fit one measured above the new upper bound
+        assert any(d["replayed"] == "too long" for d in new["grading"]["differing"])
+    # As a grower runs it: the new rule in a copy of the configuration; the changes and the truth's figures printed.
+    copy = tmp_path / "variety.toml"
+    copy.write_text(Path(cfg.path).read_text(encoding="utf-8").replace(
+        "length_range = [0.032, 0.048]", f"length_range = [{new_range[0]:.4f}, {new_range[1]:.4f}]"))
+    assert cli.main(["replay", str(path), "--fast", "--config", str(copy)]) == 0
+    out = capsys.readouterr().out
+    assert f"track {next(iter(sorted(changed)))} (measured " in out and "against the twin's truth: recorded " in out

@@ -12,6 +12,7 @@ import math
 import sys
 import tempfile
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,7 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
 from app import calibration, config
 from app.calibration import CameraInfo
+from app.cell.report import grading_pooled
 from app.perception import pipeline
 from app.perception.frame import Frame
 from app.perception.tracker import Tracker
@@ -110,6 +112,8 @@ class _Context:
     frames: int = 0
     stats: dict[str, Any] = field(default_factory=dict)
     belt: list[tuple[float, bool]] = field(default_factory=list)  # the belt's valve as the loop drove it
+    # The twin's truth per frame seq, where it recorded it with its kinds: (ident, petiole x, y, kind)
+    truths: dict[int, list[tuple[int, float, float, str]]] = field(default_factory=dict)
 
 
 def _is(value: Any, kind: Any) -> bool:
@@ -131,6 +135,7 @@ _DETECTIONS = {"seq": int, "detections": [_DETECTION]}
 _TARGET_CHOSEN = {"q_from": [float, 6], "leave_s": float, "tracks_stamp": float, "stamp": float, "track": int,
                   "xyz": [float, 3]}
 _CUTTING = {"track": int, "outcome": str}
+_TRUTH = {"seq": int, "cuttings": [{"ident": int, "petiole_xyz?": [float, 3], "kind?": str}]}
 
 
 def _shaped(m: Recorded, kind: dict, value: Any = None) -> Any:
@@ -147,6 +152,7 @@ def _context(rec: Recording) -> _Context:
     cam, T = None, None
     dets: dict[int, list[dict]] = {}
     targets, cuttings, stats, frames = [], [], {}, 0
+    truths: dict[int, list[tuple[int, float, float, str]]] = {}
     belt: list[tuple[float, bool]] = []
     for m in rec.messages():
         if m.topic == topics.COLOUR:
@@ -162,6 +168,10 @@ def _context(rec: Recording) -> _Context:
             targets.append(_shaped(m, _TARGET_CHOSEN if "q_from" in (t := _shaped(m, {})) else {}, t))
         elif m.topic == topics.CUTTING:
             cuttings.append(_shaped(m, _CUTTING))
+        elif m.topic == topics.TRUTH:
+            t = _shaped(m, _TRUTH)
+            if all("petiole_xyz" in c and "kind" in c for c in t["cuttings"]):  # recorded with its kinds
+                truths[t["seq"]] = [(c["ident"], *c["petiole_xyz"][:2], c["kind"]) for c in t["cuttings"]]
         elif m.topic == topics.STATS:
             stats = _shaped(m, {"frames_dropped?": int})
         elif m.topic == topics.VALVES:
@@ -190,7 +200,7 @@ def _context(rec: Recording) -> _Context:
             raise RecordingError(f"{rec.path}: recorded {str(e).replace(tmp + '/', '')}") from None
     if cam is None or T is None:
         raise RecordingError(f"{rec.path}: no camera calibration or camera pose recorded")
-    return _Context(cfg, cam, T, dets, targets, cuttings, frames, stats, belt)
+    return _Context(cfg, cam, T, dets, targets, cuttings, frames, stats, belt, truths)
 
 
 class _Untaken:
@@ -306,6 +316,8 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
             meet = meet if isinstance(meet, (int, float)) and math.isfinite(meet) else c["t_grasp"] - cycle.cc.sense_s
             grasps.append((before, c["track"], ("disturb", meet)))
     src = ReplaySource(path)
+    lengths: dict[int, float] = {}
+    truth = _TruthMap()
     frames = compared = identical = n_rec = n_new = 0
     gained_all = lost_all = 0
     shifts_all: list[float] = []
@@ -334,6 +346,9 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
             for t in tracks:  # as the cell judges every track it might choose
                 if t.ident not in taken:
                     cycle.grader.judge(t, tracks)
+                    if t.stem_length_sigma <= cycle.grader.max_length_sigma:
+                        lengths.setdefault(t.ident, float(t.stem_length))  # the length first judged
+            truth.see(ctx.truths.get(frame.seq), tracks)
             t2 = time.perf_counter()
             det_ms.append(got.detect_s * 1e3)
             chain_ms.append((got.chain_s - got.detect_s + t2 - t1) * 1e3)
@@ -388,14 +403,58 @@ def replay(path: Path | str, detector, weights_sha: str, fast: bool = True, prog
         "grading": {"recorded": len(recorded_verdicts), "replayed": len(replayed_verdicts),
                     "same": sum(replayed_verdicts.get(k) == v for k, v in recorded_verdicts.items()),
                     "differing": [{"track": k, "recorded": recorded_verdicts.get(k),
-                                   "replayed": replayed_verdicts.get(k)}
+                                   "replayed": replayed_verdicts.get(k), "length_m": lengths.get(k)}
                                   for k in sorted(set(recorded_verdicts) | set(replayed_verdicts))
-                                  if recorded_verdicts.get(k) != replayed_verdicts.get(k)]},
+                                  if recorded_verdicts.get(k) != replayed_verdicts.get(k)],
+                    "verdicts": {str(k): v for k, v in sorted(replayed_verdicts.items())},
+                    # per track, the petiole → cut end length it was first judged by (m)
+                    "lengths_m": {str(k): v for k, v in sorted(lengths.items())},
+                    # against the twin's truth, where it recorded it: the recorded verdicts' figures and the replay's
+                    "truth": None if not truth.kind else {
+                        "recorded": grading_pooled(truth.confusion(recorded_verdicts)),
+                        "replayed": grading_pooled(truth.confusion(replayed_verdicts))}},
         "cuttings": {"recorded": sum(c.get("outcome") != "rejected" for c in ctx.cuttings),
                      "planted": sum(c.get("outcome") == "planted" for c in ctx.cuttings), "not_planted": missed},
         "timing": {"detector_ms_median": q(det_ms, 50), "detector_ms_p95": q(det_ms, 95),
                    "localize_track_ms_median": q(chain_ms, 50)},
     }
+
+
+class _TruthMap:
+    """The replay's tracks to the twin's cuttings: each track is the cutting whose true petiole lay nearest it
+    (within MATCH) in most of its frames; a cutting's verdict is that of its track seen most."""
+
+    MATCH = 0.015  # m
+
+    def __init__(self) -> None:
+        self.kind: dict[int, str] = {}  # true ident → fit or its unfit kind
+        self.votes: dict[int, Counter] = {}  # track → true ident → frames
+
+    def see(self, truths: list[tuple[int, float, float, str]] | None, tracks: list) -> None:
+        if not truths:
+            return
+        xy = np.array([(x, y) for _, x, y, _ in truths])
+        for ident, _, _, kind in truths:
+            self.kind[ident] = kind
+        for t in tracks:
+            d = np.linalg.norm(xy - t.xy, axis=1)
+            k = int(np.argmin(d))
+            if d[k] <= self.MATCH:
+                self.votes.setdefault(t.ident, Counter())[truths[k][0]] += 1
+
+    def confusion(self, verdicts: dict[int, str]) -> dict[str, dict[str, int]]:
+        """Per true kind, the cuttings tracked: rejected for a reason, or not rejected ("accepted")."""
+        best: dict[int, tuple[int, int]] = {}  # true ident → (frames, track)
+        for track, votes in self.votes.items():
+            ident, n = votes.most_common(1)[0]
+            if n > best.get(ident, (0, 0))[0]:
+                best[ident] = (n, track)
+        out: dict[str, dict[str, int]] = {}
+        for ident, (_, track) in sorted(best.items()):
+            row = out.setdefault(self.kind.get(ident, "fit"), {})
+            fate = verdicts.get(track) or "accepted"
+            row[fate] = row.get(fate, 0) + 1
+        return out
 
 
 def format_report(r: dict) -> str:
@@ -431,8 +490,15 @@ def format_report(r: dict) -> str:
         lines.append(f"graded out: {g['recorded']} recorded, {g['replayed']} now, {g['same']} the same track for the "
                      "same reason")
         for m in g["differing"]:
-            lines.append(f"  track {m['track']}: recorded {m['recorded'] or 'stuck or refused'}, now "
+            length = "" if m.get("length_m") is None else f" (measured {1000 * m['length_m']:.1f} mm)"
+            lines.append(f"  track {m['track']}{length}: recorded {m['recorded'] or 'stuck or refused'}, now "
                          f"{m['replayed'] or 'in spec'}")
+    if g.get("truth"):
+        def pr(x: dict) -> str:
+            return ", ".join(f"{k} {'n/a' if x[k] is None else format(x[k], '.2f')}" for k in ("precision", "recall"))
+
+        was, now = g["truth"]["recorded"], g["truth"]["replayed"]
+        lines.append(f"against the twin's truth: recorded {pr(was)}; now {pr(now)}")
     if tm["detector_ms_median"] is not None:
         lines.append(f"per frame: detector {tm['detector_ms_median']:.1f} ms median ({tm['detector_ms_p95']:.1f} "
                      f"p95), localiser + tracker {tm['localize_track_ms_median']:.2f} ms")

@@ -79,7 +79,7 @@ JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
         "stamp": _num, "seq": {"type": "integer"},
         "cuttings": {"type": "array", "items": {"type": "object", "properties": {
             "ident": {"type": "integer"}, "petiole_px": _vec, "stem_end_px": _vec, "petiole_box": _vec,
-            "stem_end_box": _vec, "petiole_visible": _num}}}}}),
+            "stem_end_box": _vec, "petiole_visible": _num, "petiole_xyz": _vec, "kind": {"type": "string"}}}}}}),
     STATS: ("cuttage.RecorderStats", {"type": "object", "properties": {
         "frames_written": {"type": "integer"}, "frames_dropped": {"type": "integer"},
         "joints_dropped": {"type": "integer"}}}),
@@ -186,7 +186,7 @@ def truth_dict(t) -> dict[str, Any]:
     """A twin's app.sim.render.Truth as /sim/truth writes it."""
     return {"ident": int(t.ident), "petiole_px": list(t.petiole_px), "stem_end_px": list(t.stem_end_px),
             "petiole_box": list(t.petiole_box), "stem_end_box": list(t.stem_end_box),
-            "petiole_visible": float(t.petiole_visible)}
+            "petiole_visible": float(t.petiole_visible), "petiole_xyz": list(t.petiole_xyz), "kind": t.kind}
 
 
 def _point(p) -> dict[str, Any]:

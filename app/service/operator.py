@@ -58,8 +58,9 @@ def depth_qualified(stem_length_sigma: float | None, cfg: CellConfig) -> bool:
     return stem_length_sigma is not None and math.isfinite(stem_length_sigma) and 2 * stem_length_sigma <= margin
 
 
-def figures(records: Sequence[CuttingRecord], rejected: int, cfg: CellConfig) -> dict:
-    """Cuttings an hour, depth qualified, upright, missed and rejected over `records` (a tray's or a shift's).
+def figures(records: Sequence[CuttingRecord], rejected: Sequence[str], cfg: CellConfig) -> dict:
+    """Cuttings an hour, depth qualified, upright, missed over `records` (a tray's or a shift's), and those graded
+    out in it (`rejected`: each one's reason), counted and by reason.
     The hour's rate is over the work done: from the first cutting's start to the last one's end, so a pause
     does not lower it and the figures change only as cuttings end.
 
@@ -85,5 +86,6 @@ def figures(records: Sequence[CuttingRecord], rejected: int, cfg: CellConfig) ->
         "upright_pct": pct(upright),
         "missed_pct": round(100 * (len(last) - len(planted)) / len(last), 1) if last else None,
         "outcomes": dict(Counter(r.outcome for r in last.values())),
-        "rejected": max(0, rejected),
+        "rejected": len(rejected),
+        "rejected_by_reason": dict(Counter(rejected).most_common()),
     }

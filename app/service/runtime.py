@@ -88,7 +88,8 @@ class Service:
         self._last_state = cell.cycle.state
         # Figures: the shift is this process's life, the tray is since the book's tray last changed.
         self._tray_id, self._tray_from = cell.book.tray_id, len(cell.cycle.records)
-        self._rejected_at_tray = len(cell.cycle.zone.rejected)
+        self._rejected_at_tray = set(cell.cycle.zone.rejected)  # graded out before this tray
+        self._rejected_told: set[int] = set(cell.cycle.zone.rejected)  # graded out, in the events
         inner = getattr(cell, "cell", None)
         self._nodes = tuple(inner.control.bus.nodes) if inner is not None else ()
         self._cfg = inner.cfg if inner is not None else None
@@ -268,6 +269,10 @@ class Service:
             cell_no = f"cell {rec.cell + 1} of tray {c.book.tray_id}" if rec.cell is not None else "no cell"
             self._event("cutting", f"cutting {rec.track}: {rec.outcome}, {cell_no}")  # cells counted from 1
         self._recorded = len(c.records)
+        for ident, why in c.zone.rejected.items():
+            if ident not in self._rejected_told:
+                self._rejected_told.add(ident)
+                self._event("graded", f"cutting {ident} graded out: {why}, into the reject bin")
         fault = self.loop.status.fault
         text = None if fault is None else str(fault)
         if text != self._last_fault:
@@ -293,7 +298,7 @@ class Service:
             next_cell = None
         if book.tray_id != self._tray_id:
             self._tray_id, self._tray_from = book.tray_id, len(c.records)
-            self._rejected_at_tray = len(c.zone.rejected)
+            self._rejected_at_tray = set(c.zone.rejected)
             self._event("operator", f"tray {book.tray_id}")
         self._snapshot = {
             "mode": self.settings.mode, "state": c.state, "phase": c.phase, "waiting": c.waiting,
@@ -346,9 +351,10 @@ class Service:
         if key != self._figures_key:
             self._figures_key = key
             self._figures_cache = {
-                "tray": operator.figures(c.records[self._tray_from:], len(c.zone.rejected) - self._rejected_at_tray,
+                "tray": operator.figures(c.records[self._tray_from:], [why for k, why in c.zone.rejected.items()
+                                                                        if k not in self._rejected_at_tray],
                                          self._cfg),
-                "shift": operator.figures(c.records, len(c.zone.rejected), self._cfg)}
+                "shift": operator.figures(c.records, list(c.zone.rejected.values()), self._cfg)}
         return self._figures_cache
 
     def _begin_stop(self) -> None:

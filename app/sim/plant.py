@@ -151,8 +151,10 @@ class TwinCamera:
         with p.lock:
             p.world.advance(world_t)
             placed = p.world.truth()
-        frame, self.truths = self.renderer.render(placed, self.rng, stamp=stamp, seq=self._seq,
-                                                  belt_offset=p.world.belt_pos)
+            unfit = dict(p.world.unfit)
+        frame, truths = self.renderer.render(placed, self.rng, stamp=stamp, seq=self._seq,
+                                             belt_offset=p.world.belt_pos)
+        self.truths = [replace(t, kind=unfit.get(t.ident, "fit")) for t in truths]
         if self.truth_sink is not None:
             self.truth_sink.truth(stamp, self._seq, self.truths)
         self._seq += 1

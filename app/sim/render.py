@@ -40,6 +40,7 @@ class Truth:
     petiole_box: tuple[float, float, float, float]  # x1 y1 x2 y2, frame pixels
     stem_end_box: tuple[float, float, float, float]
     petiole_visible: float  # fraction of the petiole box area not covered by leaves above it
+    kind: str = "fit"  # or the twin's kind of unfit cutting (app.sim.world: short, long, broken, crossed)
 
 
 @dataclass(frozen=True)

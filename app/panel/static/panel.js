@@ -24,7 +24,10 @@ function render(s) {
     const fig = (s.figures || {})[scope] || {};
     for (const k of ["per_hour", "planted", "depth_ok_pct", "upright_pct", "missed_pct", "rejected"]) {
       const v = fig[k];
-      $(`f-${scope}-${k}`).textContent = v == null ? "–" : (k.endsWith("pct") ? v.toFixed(1) + " %" : v);
+      let text = v == null ? "–" : (k.endsWith("pct") ? v.toFixed(1) + " %" : String(v));
+      const why = Object.entries(k === "rejected" ? fig.rejected_by_reason || {} : {});
+      if (why.length) text += " (" + why.map(([r, n]) => `${n} ${r}`).join(", ") + ")";  // the reasons in words
+      $(`f-${scope}-${k}`).textContent = text;
     }
   }
   const ev = $("events");
