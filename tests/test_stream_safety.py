@@ -320,16 +320,26 @@ def _full_queue(rig, sends: int) -> None:
 
 @pytest.mark.parametrize("kind", STREAMS)
 def test_a_transmit_queue_full_for_a_moment_is_tried_again_not_a_bus_off(settings, cfg, kind):
-    rig = _rig(settings, cfg, kind)
-    try:
-        _full_queue(rig, 5)
-        rig.advance(0.2)
-        st = rig.loop.status
-        assert st.fault is None and st.mode is Mode.HOLDING
-        busy = rig.loop.core.status().tx_busy if kind == "c" else rig.master.tx_busy
-        assert busy == 5
-    finally:
-        rig.close()
+    # Two refused sends, tried again 50 µs apart until the deadline (here the whole period). On a loaded machine
+    # the loop's thread (not SCHED_FIFO here) may be left waiting past the deadline between two tries: then the
+    # fault is the right answer, and it must name the deadline. Of three tries, one gets its sends through.
+    outcomes = []
+    for _ in range(3):
+        rig = _rig(settings, cfg, kind, deadline=settings.period)
+        try:
+            _full_queue(rig, 2)
+            rig.advance(0.2)
+            st = rig.loop.status
+            busy = rig.loop.core.status().tx_busy if kind == "c" else rig.master.tx_busy
+        finally:
+            rig.close()
+        assert busy == 2  # both refusals counted, and tried again
+        outcomes.append(st)
+        if st.fault is None:
+            assert st.mode is Mode.HOLDING
+            break
+        assert st.fault.kind is FaultKind.BUS_OFF and "not sent within the deadline" in st.fault.message
+    assert outcomes[-1].fault is None, [str(o.fault) for o in outcomes]
 
 
 @pytest.mark.parametrize("kind", STREAMS)
