@@ -75,8 +75,9 @@ class CycleConfig:
     # still uncertain) before it runs on and lets that cutting go
     hold_s: float = field(default=2.0, metadata=toml(positive=True))
     # Where the belt holds a target the arm cannot be at in time: this share of the pick zone's length from its
-    # upstream end (in the middle the camera sees it best and the arm reaches it soonest).
-    hold_at: float = field(default=0.5, metadata=toml(share=True, what="a share of the pick zone, 0 to 1"))
+    # upstream end. Far downstream, the belt runs longer before each stop (a stopped belt lays no feed) and the
+    # grasps lie nearer the tray; 3 cm short of the zone's end leaves room for a plan's drift (README "The belt").
+    hold_at: float = field(default=0.85, metadata=toml(share=True, what="a share of the pick zone, 0 to 1"))
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> CycleConfig:
