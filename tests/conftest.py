@@ -106,3 +106,25 @@ def _root_logging_restored():
     yield
     root.handlers[:] = handlers
     root.setLevel(level)
+
+
+@pytest.fixture
+def lay_short_first():
+    """Make the first cutting to reach the pick zone of a twin's world short (laid by its petiole where it lay, the
+    twin's truth saying so); returns it as it was."""
+    import math
+    from dataclasses import replace
+
+    from app.sim import cuttings
+
+    def lay(world):
+        first = max(world.on_belt, key=lambda p: p.petiole(0.0)[0])
+        short = cuttings.sample(np.random.default_rng(1), "short")
+        pet = first.petiole(0.0)
+        world.on_belt[world.on_belt.index(first)] = replace(
+            first, cutting=short, x=float(pet[0] - short.petiole_u * math.cos(first.heading)),
+            y=float(pet[1] - short.petiole_u * math.sin(first.heading)))
+        world.unfit[first.ident] = "short"
+        return first
+
+    return lay

@@ -161,18 +161,11 @@ def test_grading_config_switches_each_criterion_off(tmp_path, cfg):
     assert set(REASONS) == {"too short", "too long", "no cut end", "crossed", "bent", "faint"}
 
 
-def test_an_unfit_cutting_rides_off_into_the_reject_bin_and_the_fit_ones_are_stuck(cfg, detector, tmp_path):
+def test_an_unfit_cutting_rides_off_into_the_reject_bin_and_the_fit_ones_are_stuck(cfg, detector, tmp_path,
+                                                                                   lay_short_first):
     r = cell.TwinRun(cfg, detector, cell.SimConfig(cuttings=2, seed=3, unfit=0.0), tmp_path)
     try:
-        # The first cutting to reach the pick zone is made short (laid by its petiole where it lay).
-        w = r.world
-        first = max(w.on_belt, key=lambda p: p.petiole(0.0)[0])
-        short = cuttings.sample(np.random.default_rng(1), "short")
-        pet = first.petiole(0.0)
-        w.on_belt[w.on_belt.index(first)] = replace(
-            first, cutting=short, x=float(pet[0] - short.petiole_u * math.cos(first.heading)),
-            y=float(pet[1] - short.petiole_u * math.sin(first.heading)))
-        w.unfit[first.ident] = "short"
+        first = lay_short_first(r.world)
         r.start()
         assert r.until(lambda: r.done() and first.ident in r.fates, 300.0)
         rep = r.report()

@@ -286,25 +286,15 @@ def test_the_figures_count_a_retried_cutting_once_and_judge_only_what_the_cell_m
     assert f["upright_pct"] == 100.0 and f["per_hour"] == 4
 
 
-def test_the_operator_reads_why_a_cutting_was_graded_out(tmp_path):
+def test_the_operator_reads_why_a_cutting_was_graded_out(tmp_path, lay_short_first):
     # The first cutting to come is too short: the events say so in words, and the tray's graded-out count names it.
-    import math
-
-    from app.sim import cuttings
-
     cfg = config.load()
     s = replace(service_settings.from_config(cfg), mode="sim", data_dir=tmp_path / "data",
                 recording_dir=tmp_path / "rec", socket=tmp_path / "ctl.sock")
     args = argparse.Namespace(cuttings=2, seed=3, disordered=False, threaded=False)
     cell = commands._compose(cfg, s, None, open_detector(None), NullSink(),
                              calibration.load_camera(s.camera_calibration), args)
-    w = cell.plant.world  # the lockstep twin's world
-    first = max(w.on_belt, key=lambda p: p.petiole(0.0)[0])
-    short = cuttings.sample(np.random.default_rng(1), "short")
-    pet = first.petiole(0.0)
-    w.on_belt[w.on_belt.index(first)] = replace(
-        first, cutting=short, x=float(pet[0] - short.petiole_u * math.cos(first.heading)),
-        y=float(pet[1] - short.petiole_u * math.sin(first.heading)))
+    lay_short_first(cell.plant.world)  # the lockstep twin's world
     service = Service(cell, s, NullSink())
     thread = threading.Thread(target=service.run, daemon=True)
     thread.start()

@@ -504,30 +504,20 @@ def test_a_hostile_record_or_attachment_is_one_line_naming_it(small_recording, t
     assert len(err) == 1 and "Traceback" not in err[0] and str(bad) in err[0] and says in err[0], err
 
 
-def test_a_replay_judges_the_recorded_frames_by_another_grading_rule(cfg, tmp_path, capsys):
+def test_a_replay_judges_the_recorded_frames_by_another_grading_rule(cfg, tmp_path, capsys, lay_short_first):
     """A grower changes the length range after a shift: the replay of its recording says which cuttings the new
     rule would have stuck or rejected, and how that scores against the twin's truth; with the recorded rule it gives
     the recorded verdicts."""
-    import math
-    from dataclasses import replace as with_
 
     from app.cell.grading import GradingConfig
     from app.perception.detector import Detector
-    from app.sim import cuttings
 
     det = Detector.open(cli.DEFAULT_WEIGHTS)
     path = tmp_path / "graded.mcap"
     rec = for_cell(path, cfg, cli.DEFAULT_WEIGHTS, calibration.DEFAULT_CAMERA, calibration.DEFAULT_HANDEYE)
     r = sim_cell.TwinRun(cfg, det, sim_cell.SimConfig(cuttings=1, seed=3, unfit=0.0), tmp_path / "work", sink=rec)
     try:
-        w = r.world
-        first = max(w.on_belt, key=lambda p: p.petiole(0.0)[0])
-        short = cuttings.sample(np.random.default_rng(1), "short")
-        pet = first.petiole(0.0)
-        w.on_belt[w.on_belt.index(first)] = with_(
-            first, cutting=short, x=float(pet[0] - short.petiole_u * math.cos(first.heading)),
-            y=float(pet[1] - short.petiole_u * math.sin(first.heading)))
-        w.unfit[first.ident] = "short"
+        first = lay_short_first(r.world)
         r.start()
         assert r.until(lambda: r.done() and first.ident in r.fates, 300.0)
     finally:
