@@ -185,16 +185,21 @@ def test_one_wrongly_paired_stem_end_does_not_turn_the_tracks_yaw():
         assert abs(math.degrees(s.yaw) - 5.0) < 1.0
 
 
-def test_a_cutting_the_jaws_pushed_aside_keeps_its_track_and_is_confirmed_afresh():
+BELT_SPEED = 0.05  # m/s of the belt under the hand-made observations below
+
+
+def _on_belt(x: float, y: float, t: float, sigma: float = 0.0006):
+    """A petiole seen at (x, y) at t = 0, carried along the belt, with its yaw 5°, at time t."""
     from app.perception.localize import CuttingObservation, WorldPoint
 
-    speed, sigma = 0.05, 0.0006
-    tracker = Tracker(TrackerConfig(belt_speed_prior=speed))
+    wp = WorldPoint(np.array([x + BELT_SPEED * t, y, 0.2024]), np.diag([sigma**2, sigma**2, 1e-8]), PETIOLE, 0.9,
+                    (0.0, 0.0), "fused", 49)
+    return CuttingObservation(wp, math.radians(5.0), 0.02, None, t)
 
-    def obs(x: float, y: float, t: float) -> CuttingObservation:
-        wp = WorldPoint(np.array([x + speed * t, y, 0.2024]), np.diag([sigma**2, sigma**2, 1e-8]), PETIOLE, 0.9,
-                        (0.0, 0.0), "fused", 49)
-        return CuttingObservation(wp, math.radians(5.0), 0.02, None, t)
+
+def test_a_cutting_the_jaws_pushed_aside_keeps_its_track_and_is_confirmed_afresh():
+    tracker = Tracker(TrackerConfig(belt_speed_prior=BELT_SPEED))
+    obs = _on_belt
 
     for k in range(10):  # the target, 10 frames a second
         tracker.update([obs(0.10, 0.32, k / 10)], k / 10)
@@ -217,15 +222,8 @@ def test_a_frame_from_before_the_jaws_met_the_stem_does_not_settle_the_pushed_tr
     # The miss is known after a frame taken just before the jaws met the stem has been captured: processed after
     # the disturbance, that frame shows the cutting where it lay. The pushed cutting, seen 6.5 mm aside in the
     # frames after, is still the same track.
-    from app.perception.localize import CuttingObservation, WorldPoint
-
-    speed, sigma = 0.05, 0.0006
-    tracker = Tracker(TrackerConfig(belt_speed_prior=speed))
-
-    def obs(x: float, y: float, t: float) -> CuttingObservation:
-        wp = WorldPoint(np.array([x + speed * t, y, 0.2024]), np.diag([sigma**2, sigma**2, 1e-8]), PETIOLE, 0.9,
-                        (0.0, 0.0), "fused", 49)
-        return CuttingObservation(wp, math.radians(5.0), 0.02, None, t)
+    tracker = Tracker(TrackerConfig(belt_speed_prior=BELT_SPEED))
+    obs = _on_belt
 
     for k in range(10):
         tracker.update([obs(0.10, 0.32, k / 10)], k / 10)
